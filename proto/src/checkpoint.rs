@@ -1,0 +1,1 @@
+//! Checkpoints (C2SP tlog-checkpoint). Owned by the merkle/note work.

@@ -1,0 +1,1 @@
+//! Signed notes (C2SP signed-note). Owned by the merkle/note work.
