@@ -1,0 +1,565 @@
+//! Chain verification: the one path by which records become trusted, used by `eds-verify`, by
+//! `eds ledger verify` and (later) by the cloud ingest gate.
+//!
+//! Records are pushed in order. For each record the checks run in this order, and the first
+//! failing one is reported (docs/formats.md §5 lists the codes):
+//!
+//! 1. decoding (`malformed`, `truncated`, `trailing_bytes`);
+//! 2. device id equals the chain's (`device_mismatch`);
+//! 3. sequence: genesis is 0 (`wrong_genesis`), then exactly +1 (`sequence_gap`); a sequence
+//!    already seen with the same record is `sequence_regression`, with a different validly
+//!    signed record `equivocation`;
+//! 4. key: known and trusted (`unknown_key`), not revoked or retired by rotation
+//!    (`revoked_key`);
+//! 5. signature (`bad_signature`);
+//! 6. genesis `prev_hash` is zero (`wrong_genesis`), later ones equal the previous record hash
+//!    (`prev_hash_mismatch`);
+//! 7. timestamp not below the previous one (`timestamp_regression`);
+//! 8. every blob present (`blob_missing`) with its length (`blob_length_mismatch`) and BLAKE3
+//!    (`blob_hash_mismatch`).
+//!
+//! Signatures are checked in batches (ed25519-dalek `verify_batch`); when a batch fails, each of
+//! its signatures is checked alone to find the first bad one, so the report is the same as with
+//! one-by-one verification.
+
+use ed25519_dalek::{Signature, VerifyingKey};
+use eds_proto::record::{
+    Hash, KeyRotation, Record, RecordBody, RecordKind, GENESIS_PREV_HASH,
+};
+use eds_proto::{DecodeError, DeviceId, KeyId};
+
+use crate::keys::{key_id, KeyStatus, TrustedKeys};
+use crate::sign::record_hash;
+
+/// Signatures verified per batch.
+const BATCH: usize = 256;
+
+/// Where blob contents are found (a bundle's `blobs/` folder, the ledger's blob tree, S3).
+pub trait BlobSource {
+    /// Length and actual BLAKE3 of the stored content addressed by `hash`, or `None` when absent.
+    fn stat(&self, hash: &Hash) -> std::io::Result<Option<(u64, Hash)>>;
+}
+
+/// A source with no blobs at all (every referenced blob is missing).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoBlobs;
+
+impl BlobSource for NoBlobs {
+    fn stat(&self, _: &Hash) -> std::io::Result<Option<(u64, Hash)>> {
+        Ok(None)
+    }
+}
+
+/// Why a chain is invalid. [`Failure::code`] gives the stable reason code.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Failure {
+    /// The record bytes do not decode.
+    #[error("{0}")]
+    Decode(DecodeError),
+    /// The record belongs to another device's chain.
+    #[error("record is for device {found:?}, chain is {expected:?}")]
+    DeviceMismatch {
+        /// Chain's device.
+        expected: String,
+        /// Record's device.
+        found: String,
+    },
+    /// The chain does not start with a proper genesis record.
+    #[error("wrong genesis: {0}")]
+    WrongGenesis(String),
+    /// A sequence number was skipped (a record is missing or the chain was reordered).
+    #[error("sequence gap: expected {expected}, found {found}")]
+    SequenceGap {
+        /// Sequence expected.
+        expected: u64,
+        /// Sequence found.
+        found: u64,
+    },
+    /// A sequence number went back: the same record replayed or duplicated.
+    #[error("sequence regression: expected {expected}, found {found} (a copy of an earlier record)")]
+    SequenceRegression {
+        /// Sequence expected.
+        expected: u64,
+        /// Sequence found.
+        found: u64,
+    },
+    /// Two different validly signed records carry one sequence number.
+    #[error("equivocation: a second, different record for sequence {sequence} (first {}, second {})", hex::encode(.first), hex::encode(.second))]
+    Equivocation {
+        /// Sequence number.
+        sequence: u64,
+        /// Hash of the record seen first.
+        first: Hash,
+        /// Hash of the conflicting record.
+        second: Hash,
+    },
+    /// The signing key is not trusted.
+    #[error("unknown key {}", hex::encode(.0))]
+    UnknownKey(KeyId),
+    /// The signing key is revoked, or was retired by a key rotation.
+    #[error("revoked key {}: {why}", hex::encode(.key_id))]
+    RevokedKey {
+        /// Key id.
+        key_id: KeyId,
+        /// Revoked in the trust set, or retired at which sequence.
+        why: String,
+    },
+    /// The signature does not verify.
+    #[error("bad signature")]
+    BadSignature,
+    /// `prev_hash` is not the previous record's hash.
+    #[error("prev_hash mismatch: expected {}, found {}", hex::encode(.expected), hex::encode(.found))]
+    PrevHashMismatch {
+        /// Hash of the previous record.
+        expected: Hash,
+        /// Hash in the record.
+        found: Hash,
+    },
+    /// The timestamp is earlier than the previous record's.
+    #[error("timestamp regression: {found} ms < previous {previous} ms")]
+    TimestampRegression {
+        /// Previous timestamp.
+        previous: u64,
+        /// This record's timestamp.
+        found: u64,
+    },
+    /// A referenced blob is not present.
+    #[error("blob {name:?} ({}) is missing", hex::encode(.hash))]
+    BlobMissing {
+        /// Blob name.
+        name: String,
+        /// Its BLAKE3.
+        hash: Hash,
+    },
+    /// A blob has another length than its descriptor says.
+    #[error("blob {name:?} is {found} bytes, the record says {expected}")]
+    BlobLengthMismatch {
+        /// Blob name.
+        name: String,
+        /// Length in the descriptor.
+        expected: u64,
+        /// Length found.
+        found: u64,
+    },
+    /// A blob's content does not hash to its descriptor's BLAKE3.
+    #[error("blob {name:?} content does not match its BLAKE3 {}", hex::encode(.expected))]
+    BlobHashMismatch {
+        /// Blob name.
+        name: String,
+        /// Hash in the descriptor.
+        expected: Hash,
+    },
+    /// There are no records at all.
+    #[error("the chain is empty")]
+    Empty,
+    /// Reading a blob failed (an environment problem, not evidence of tampering).
+    #[error("cannot read blob: {0}")]
+    Io(String),
+}
+
+impl Failure {
+    /// Stable machine-readable reason code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Failure::Decode(e) => e.code(),
+            Failure::DeviceMismatch { .. } => "device_mismatch",
+            Failure::WrongGenesis(_) => "wrong_genesis",
+            Failure::SequenceGap { .. } => "sequence_gap",
+            Failure::SequenceRegression { .. } => "sequence_regression",
+            Failure::Equivocation { .. } => "equivocation",
+            Failure::UnknownKey(_) => "unknown_key",
+            Failure::RevokedKey { .. } => "revoked_key",
+            Failure::BadSignature => "bad_signature",
+            Failure::PrevHashMismatch { .. } => "prev_hash_mismatch",
+            Failure::TimestampRegression { .. } => "timestamp_regression",
+            Failure::BlobMissing { .. } => "blob_missing",
+            Failure::BlobLengthMismatch { .. } => "blob_length_mismatch",
+            Failure::BlobHashMismatch { .. } => "blob_hash_mismatch",
+            Failure::Empty => "empty_chain",
+            Failure::Io(_) => "io_error",
+        }
+    }
+}
+
+/// The first failure of a chain: where and why.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("record #{index}{}: {failure}", .sequence.map(|s| format!(" (sequence {s})")).unwrap_or_default())]
+pub struct ChainError {
+    /// Zero-based position of the record in the input.
+    pub index: usize,
+    /// Its sequence number, when it could be decoded.
+    pub sequence: Option<u64>,
+    /// What is wrong.
+    pub failure: Failure,
+}
+
+impl ChainError {
+    /// Stable machine-readable reason code.
+    pub fn code(&self) -> &'static str {
+        self.failure.code()
+    }
+}
+
+/// A chain that passed every check. Only [`ChainVerifier::finish`] makes one.
+#[derive(Debug, Clone)]
+pub struct VerifiedChain {
+    device_id: DeviceId,
+    hashes: Vec<Hash>,
+    first_sequence: u64,
+    last_timestamp_ms: u64,
+    keys: Vec<VerifyingKey>,
+    active_key: VerifyingKey,
+}
+
+impl VerifiedChain {
+    /// Device that wrote the chain.
+    pub fn device_id(&self) -> &DeviceId {
+        &self.device_id
+    }
+    /// Number of records.
+    pub fn len(&self) -> u64 {
+        self.hashes.len() as u64
+    }
+    /// Always false: an empty chain does not verify.
+    pub fn is_empty(&self) -> bool {
+        self.hashes.is_empty()
+    }
+    /// Sequence of the first record.
+    pub fn first_sequence(&self) -> u64 {
+        self.first_sequence
+    }
+    /// Sequence of the last record.
+    pub fn head_sequence(&self) -> u64 {
+        self.first_sequence + self.len() - 1
+    }
+    /// Hash of the last record.
+    pub fn head_hash(&self) -> Hash {
+        *self.hashes.last().expect("non-empty")
+    }
+    /// Timestamp of the last record.
+    pub fn last_timestamp_ms(&self) -> u64 {
+        self.last_timestamp_ms
+    }
+    /// Record hashes in order (the Merkle leaves' data).
+    pub fn record_hashes(&self) -> &[Hash] {
+        &self.hashes
+    }
+    /// Every key that signed a record of the chain, in order of first use.
+    pub fn signing_keys(&self) -> &[VerifyingKey] {
+        &self.keys
+    }
+    /// The key allowed to sign the next record.
+    pub fn active_key(&self) -> &VerifyingKey {
+        &self.active_key
+    }
+}
+
+struct Pending {
+    index: usize,
+    sequence: u64,
+    key: VerifyingKey,
+    message: Vec<u8>,
+    signature: Signature,
+}
+
+/// Verifies a chain record by record; see the module docs for the order of checks.
+pub struct ChainVerifier {
+    trust: TrustedKeys,
+    /// Keys retired by rotation: key id → sequence of the rotation record.
+    retired: Vec<(KeyId, u64)>,
+    used_keys: Vec<VerifyingKey>,
+    active: Option<KeyId>,
+    device: Option<DeviceId>,
+    hashes: Vec<Hash>,
+    next_index: usize,
+    last_ts: u64,
+    pending: Vec<Pending>,
+    failed: Option<ChainError>,
+}
+
+impl std::fmt::Debug for ChainVerifier {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ChainVerifier")
+            .field("device", &self.device)
+            .field("records", &self.hashes.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl ChainVerifier {
+    /// A verifier for a chain that starts at genesis, trusting exactly `trust` (plus keys that
+    /// rotation records signed by a trusted key introduce).
+    pub fn new(trust: TrustedKeys) -> Self {
+        ChainVerifier {
+            trust,
+            retired: Vec::new(),
+            used_keys: Vec::new(),
+            active: None,
+            device: None,
+            hashes: Vec::new(),
+            next_index: 0,
+            last_ts: 0,
+            pending: Vec::with_capacity(BATCH),
+            failed: None,
+        }
+    }
+
+    fn fail(&mut self, index: usize, sequence: Option<u64>, failure: Failure) -> ChainError {
+        let e = ChainError {
+            index,
+            sequence,
+            failure,
+        };
+        self.failed = Some(e.clone());
+        e
+    }
+
+    /// Checks the next record. After the first error the verifier keeps returning it.
+    pub fn push(&mut self, encoded: &[u8], blobs: &dyn BlobSource) -> Result<(), ChainError> {
+        if let Some(e) = &self.failed {
+            return Err(e.clone());
+        }
+        let index = self.next_index;
+        self.next_index += 1;
+        match self.check(index, encoded, blobs) {
+            Ok(()) => {
+                if self.pending.len() >= BATCH {
+                    self.flush_signatures()?;
+                }
+                Ok(())
+            }
+            Err((sequence, failure, own_sig)) => {
+                // An earlier bad signature wins; so does this record's own bad signature when
+                // the failure comes after the signature check.
+                if let Some(p) = own_sig {
+                    self.pending.push(p);
+                }
+                self.flush_signatures()?;
+                Err(self.fail(index, sequence, failure))
+            }
+        }
+    }
+
+    /// Finishes: verifies outstanding signatures and returns the verified chain.
+    pub fn finish(mut self) -> Result<VerifiedChain, ChainError> {
+        if let Some(e) = self.failed.take() {
+            return Err(e);
+        }
+        self.flush_signatures()?;
+        let Some(device_id) = self.device.clone() else {
+            return Err(self.fail(0, None, Failure::Empty));
+        };
+        let active = self.active.expect("set with device");
+        let active_key = self
+            .used_keys
+            .iter()
+            .chain(self.trust.iter().map(|(_, (k, _))| k))
+            .find(|k| key_id(k) == active)
+            .copied()
+            .expect("active key is known");
+        Ok(VerifiedChain {
+            device_id,
+            hashes: self.hashes,
+            first_sequence: 0,
+            last_timestamp_ms: self.last_ts,
+            keys: self.used_keys,
+            active_key,
+        })
+    }
+
+    /// Verifies the pending signatures; on failure reports the first bad one.
+    fn flush_signatures(&mut self) -> Result<(), ChainError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let pending = std::mem::take(&mut self.pending);
+        let msgs: Vec<&[u8]> = pending.iter().map(|p| p.message.as_slice()).collect();
+        let sigs: Vec<Signature> = pending.iter().map(|p| p.signature).collect();
+        let keys: Vec<VerifyingKey> = pending.iter().map(|p| p.key).collect();
+        if ed25519_dalek::verify_batch(&msgs, &sigs, &keys).is_ok() {
+            self.pending = pending;
+            self.pending.clear();
+            return Ok(());
+        }
+        for p in &pending {
+            if p.key.verify_strict(&p.message, &p.signature).is_err() {
+                return Err(self.fail(p.index, Some(p.sequence), Failure::BadSignature));
+            }
+        }
+        Ok(())
+    }
+
+    /// All checks of one record except the deferred signature. On failure returns the
+    /// sequence, the failure and (for failures ordered after the signature) the record's own
+    /// signature job, which must be checked first.
+    #[allow(clippy::type_complexity)]
+    fn check(
+        &mut self,
+        index: usize,
+        encoded: &[u8],
+        blobs: &dyn BlobSource,
+    ) -> Result<(), (Option<u64>, Failure, Option<Pending>)> {
+        let (record, body_len) =
+            Record::decode(encoded).map_err(|e| (None, Failure::Decode(e), None))?;
+        let Record { body, signature } = record;
+        let seq = body.sequence;
+        let pre = |f: Failure| (Some(seq), f, None);
+
+        if let Some(dev) = &self.device {
+            if *dev != body.device_id {
+                return Err(pre(Failure::DeviceMismatch {
+                    expected: dev.to_string(),
+                    found: body.device_id.to_string(),
+                }));
+            }
+        }
+        let expected = self.hashes.len() as u64;
+        let hash = record_hash(encoded);
+        let mut equivocation = None;
+        if seq != expected {
+            if self.hashes.is_empty() {
+                return Err(pre(Failure::WrongGenesis(format!(
+                    "first record has sequence {seq}, not 0"
+                ))));
+            }
+            if seq > expected {
+                return Err(pre(Failure::SequenceGap {
+                    expected,
+                    found: seq,
+                }));
+            }
+            let first = self.hashes[seq as usize];
+            if first == hash {
+                return Err(pre(Failure::SequenceRegression {
+                    expected,
+                    found: seq,
+                }));
+            }
+            equivocation = Some(Failure::Equivocation {
+                sequence: seq,
+                first,
+                second: hash,
+            });
+        }
+
+        let key = self.key_for(&body).map_err(pre)?;
+        let rotated_in = if body.kind == RecordKind::KeyRotation {
+            let rot = KeyRotation::decode(&body.payload).expect("checked by the decoder");
+            let key = VerifyingKey::from_bytes(&rot.new_public_key).map_err(|_| {
+                pre(Failure::Decode(DecodeError::Invalid {
+                    offset: body_len - body.payload.len(),
+                    field: "payload",
+                    reason: "key_rotation payload is not a valid Ed25519 public key".into(),
+                }))
+            })?;
+            Some(key)
+        } else {
+            None
+        };
+        let job = Pending {
+            index,
+            sequence: seq,
+            key,
+            message: RecordBody::signing_message(&encoded[..body_len]),
+            signature: Signature::from_bytes(&signature),
+        };
+        let post = |f: Failure, job: Pending| Err((Some(seq), f, Some(job)));
+        if let Some(f) = equivocation {
+            return post(f, job);
+        }
+        let prev = self.hashes.last().copied().unwrap_or(GENESIS_PREV_HASH);
+        if body.prev_hash != prev {
+            let f = if seq == 0 {
+                Failure::WrongGenesis("prev_hash of sequence 0 is not 32 zero bytes".into())
+            } else {
+                Failure::PrevHashMismatch {
+                    expected: prev,
+                    found: body.prev_hash,
+                }
+            };
+            return post(f, job);
+        }
+        if seq > 0 && body.timestamp_ms < self.last_ts {
+            return post(
+                Failure::TimestampRegression {
+                    previous: self.last_ts,
+                    found: body.timestamp_ms,
+                },
+                job,
+            );
+        }
+        for b in &body.blobs {
+            let f = match blobs.stat(&b.blake3) {
+                Err(e) => Some(Failure::Io(format!("{}: {e}", b.name))),
+                Ok(None) => Some(Failure::BlobMissing {
+                    name: b.name.clone(),
+                    hash: b.blake3,
+                }),
+                Ok(Some((len, _))) if len != b.length => Some(Failure::BlobLengthMismatch {
+                    name: b.name.clone(),
+                    expected: b.length,
+                    found: len,
+                }),
+                Ok(Some((_, actual))) if actual != b.blake3 => Some(Failure::BlobHashMismatch {
+                    name: b.name.clone(),
+                    expected: b.blake3,
+                }),
+                Ok(Some(_)) => None,
+            };
+            if let Some(f) = f {
+                return post(f, job);
+            }
+        }
+
+        // Accepted (pending its signature): advance the state.
+        if self.device.is_none() {
+            self.device = Some(body.device_id.clone());
+        }
+        if !self.used_keys.contains(&key) {
+            self.used_keys.push(key);
+        }
+        self.active = Some(body.key_id);
+        if let Some(new_key) = rotated_in {
+            let new_id = key_id(&new_key);
+            if self.trust.get(&new_id).is_none() {
+                self.trust.insert(new_key, KeyStatus::Active);
+            }
+            if new_id != body.key_id {
+                self.retired.push((body.key_id, seq));
+                self.active = Some(new_id);
+            }
+        }
+        self.hashes.push(hash);
+        self.last_ts = body.timestamp_ms;
+        self.pending.push(job);
+        Ok(())
+    }
+
+    /// The trusted, unrevoked, unretired key of `body.key_id`.
+    fn key_for(&self, body: &RecordBody) -> Result<VerifyingKey, Failure> {
+        let id = body.key_id;
+        let (key, status) = self.trust.get(&id).ok_or(Failure::UnknownKey(id))?;
+        if status == KeyStatus::Revoked {
+            return Err(Failure::RevokedKey {
+                key_id: id,
+                why: "revoked in the trusted-key set".into(),
+            });
+        }
+        // A key retired by the rotation at sequence `at` signed up to and including `at`.
+        if let Some((_, at)) = self.retired.iter().find(|(k, at)| *k == id && body.sequence > *at) {
+            return Err(Failure::RevokedKey {
+                key_id: id,
+                why: format!("retired by the key rotation at sequence {at}"),
+            });
+        }
+        // After a rotation only the new key signs; before any record, any trusted key may.
+        let is_next = body.sequence == self.hashes.len() as u64;
+        if let (Some(active), true) = (self.active, is_next) {
+            if active != id {
+                return Err(Failure::UnknownKey(id));
+            }
+        }
+        Ok(key)
+    }
+}

@@ -1,0 +1,331 @@
+//! Golden vectors: a short valid chain with blobs and a key rotation, and one deliberately broken
+//! bundle per failure kind. Everything is deterministic (fixed seeds, fixed timestamps), so the
+//! committed copy in `tests/vectors/` must equal what [`write_all`] produces byte for byte.
+//!
+//! Each case is a folder `<name>/` holding `bundle/` (an evidence bundle), `case.json` (what
+//! `eds-verify` must say, and with which keys) and, for some, `trusted-keys.txt`.
+
+use std::path::Path;
+
+use ed25519_dalek::SigningKey;
+use eds_proto::checkpoint::Checkpoint;
+use eds_proto::record::{
+    BlobDescriptor, DeviceId, KeyRotation, RecordBody, RecordKind, ReferenceModel,
+    GENESIS_PREV_HASH,
+};
+use eds_shared::bundle::{device_origin, BundleWriter};
+use eds_shared::keys::key_id;
+use eds_shared::merkle;
+use eds_shared::note_sig::sign_checkpoint;
+use eds_shared::sign::{blob_hash, sign_record, SignedRecord};
+
+/// Seed of the device's first key (trusted by the regulator).
+pub const K1_SEED: [u8; 32] = [1; 32];
+/// Seed of the key that the rotation record at sequence 2 introduces.
+pub const K2_SEED: [u8; 32] = [2; 32];
+/// Seed of an attacker's key.
+pub const KX_SEED: [u8; 32] = [0x58; 32];
+/// Device of the valid chain.
+pub const DEVICE: &str = "vessel-01";
+const T0: u64 = 1_765_000_000_000;
+
+/// A record under construction, before signing.
+#[derive(Debug, Clone)]
+pub struct Draft {
+    /// Body to sign (key_id is set from the signing key).
+    pub body: RecordBody,
+    /// Blob contents by name.
+    pub blobs: Vec<(String, Vec<u8>)>,
+}
+
+fn blob(name: &str, media: &str, content: &[u8]) -> (BlobDescriptor, (String, Vec<u8>)) {
+    (
+        BlobDescriptor {
+            name: name.into(),
+            media_type: media.into(),
+            length: content.len() as u64,
+            blake3: blob_hash(content),
+        },
+        (name.into(), content.to_vec()),
+    )
+}
+
+/// The drafts of the valid chain: 5 records, blobs on 0, 1 and 4, rotation K1 → K2 at 2.
+pub fn drafts(device: &str) -> Vec<Draft> {
+    let k2 = SigningKey::from_bytes(&K2_SEED).verifying_key();
+    let report = br#"{"compliant_pct":98.5,"max_deviation_mm":7.2,"mean_deviation_mm":1.1,"point_count":120000,"threshold_mm":10.0}"#;
+    let png = b"\x89PNG\r\n\x1a\n-not-a-real-image-but-bytes-are-bytes";
+    let mut out = Vec::new();
+    for seq in 0..5u64 {
+        let (kind, blobs, payload) = match seq {
+            0 => (RecordKind::MissionStart, vec![blob("mission.json", "application/json", b"{\"mission\":\"hull-2026-12\"}")], vec![]),
+            1 => (RecordKind::Report, vec![blob("heatmap.png", "image/png", png), blob("report.json", "application/json", report)], vec![]),
+            2 => (RecordKind::KeyRotation, vec![], KeyRotation { new_public_key: k2.to_bytes() }.encode()),
+            3 => (RecordKind::Flag, vec![], br#"{"deviation_mm":31.0,"class":"dent"}"#.to_vec()),
+            _ => (RecordKind::MissionEnd, vec![blob("summary.json", "application/json", b"{\"records\":5}")], vec![]),
+        };
+        let (descs, contents): (Vec<_>, Vec<_>) = blobs.into_iter().unzip();
+        out.push(Draft {
+            body: RecordBody {
+                kind,
+                device_id: DeviceId::new(device).expect("device id"),
+                key_id: [0; 16],
+                sequence: seq,
+                timestamp_ms: T0 + seq * 1000,
+                prev_hash: GENESIS_PREV_HASH,
+                sensor_serial: "LIVOX-MID360 4711".into(),
+                reference_model: Some(ReferenceModel {
+                    name: "AC20-FZK-Haus.ifc".into(),
+                    blake3: blob_hash(b"design model placeholder bytes"),
+                }),
+                software_version: "eds/0.1.0".into(),
+                blobs: descs,
+                payload,
+            },
+            blobs: contents,
+        });
+    }
+    out
+}
+
+/// Signs drafts in order, chaining prev_hash, with the key schedule of the valid chain (K1 up to
+/// and including the rotation at 2, K2 after) unless `key_for` overrides it.
+pub fn sign_chain(drafts: &[Draft], key_for: &dyn Fn(u64) -> SigningKey) -> Vec<SignedRecord> {
+    let mut prev = GENESIS_PREV_HASH;
+    drafts
+        .iter()
+        .map(|d| {
+            let key = key_for(d.body.sequence);
+            let mut body = d.body.clone();
+            body.key_id = key_id(&key.verifying_key());
+            body.prev_hash = prev;
+            let s = sign_record(body, &key).expect("valid draft");
+            prev = s.hash;
+            s
+        })
+        .collect()
+}
+
+/// Signs one body as is (prev_hash and sequence untouched).
+pub fn sign_one(body: &RecordBody, key: &SigningKey) -> SignedRecord {
+    let mut body = body.clone();
+    body.key_id = key_id(&key.verifying_key());
+    sign_record(body, key).expect("valid body")
+}
+
+/// The valid chain's key schedule.
+pub fn schedule(seq: u64) -> SigningKey {
+    SigningKey::from_bytes(if seq <= 2 { &K1_SEED } else { &K2_SEED })
+}
+
+/// Signed checkpoint over `records` (the first `size` of them), by `key`.
+pub fn checkpoint(device: &str, records: &[SignedRecord], size: usize, key: &SigningKey) -> String {
+    let leaves: Vec<_> = records[..size].iter().map(|r| merkle::leaf_hash(&r.hash)).collect();
+    let origin = device_origin(device);
+    let cp = Checkpoint::new(origin.clone(), size as u64, merkle::root(&leaves)).expect("checkpoint");
+    sign_checkpoint(&cp, &origin, key).expect("sign checkpoint")
+}
+
+/// Writes a bundle with `records` (raw encoded bytes, in the given order), the blobs of `drafts`
+/// and `checkpoint`.
+pub fn write_bundle(dir: &Path, records: &[Vec<u8>], drafts: &[Draft], checkpoint: Option<&str>) {
+    let mut w = BundleWriter::create(dir).expect("create bundle");
+    for r in records {
+        w.add_record(r).expect("add record");
+    }
+    for d in drafts {
+        for (_, content) in &d.blobs {
+            w.add_blob(content).expect("add blob");
+        }
+    }
+    for seed in [K1_SEED, K2_SEED] {
+        w.add_public_key(&SigningKey::from_bytes(&seed).verifying_key()).expect("key");
+    }
+    if let Some(cp) = checkpoint {
+        w.set_checkpoint(cp).expect("checkpoint");
+    }
+    w.finish().expect("finish bundle");
+}
+
+/// What `eds-verify` must answer for a case.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Expect {
+    /// Human-readable description of the tampering.
+    pub description: String,
+    /// Public keys (hex) to pass as `--pubkey`.
+    pub pubkeys: Vec<String>,
+    /// Whether `trusted-keys.txt` (beside `bundle/`) is passed as `--trusted-keys`.
+    pub trusted_keys_file: bool,
+    /// Expected exit status.
+    pub exit: i32,
+    /// Expected reason code (None when valid).
+    pub code: Option<String>,
+    /// Expected sequence of the failing record.
+    pub sequence: Option<u64>,
+    /// Expected position of the failing record in records.bin.
+    pub index: Option<usize>,
+}
+
+fn hexkey(seed: [u8; 32]) -> String {
+    hex::encode(SigningKey::from_bytes(&seed).verifying_key().as_bytes())
+}
+
+/// Writes every case into `out/<case>/`.
+pub fn write_all(out: &Path) {
+    let d = drafts(DEVICE);
+    let chain = sign_chain(&d, &schedule);
+    let k1 = SigningKey::from_bytes(&K1_SEED);
+    let k2 = SigningKey::from_bytes(&K2_SEED);
+    let kx = SigningKey::from_bytes(&KX_SEED);
+    let raw = |c: &[SignedRecord]| c.iter().map(|r| r.bytes.clone()).collect::<Vec<_>>();
+    let good_cp = checkpoint(DEVICE, &chain, 5, &k2);
+
+    let case = |name: &str, desc: &str, records: Vec<Vec<u8>>, cp: Option<String>, code: Option<(&str, Option<usize>, Option<u64>)>| {
+        let dir = out.join(name);
+        write_bundle(&dir.join("bundle"), &records, &d, cp.as_deref());
+        let e = Expect {
+            description: desc.into(),
+            pubkeys: vec![hexkey(K1_SEED)],
+            trusted_keys_file: false,
+            exit: if code.is_some() { 1 } else { 0 },
+            code: code.map(|c| c.0.to_string()),
+            index: code.and_then(|c| c.1),
+            sequence: code.and_then(|c| c.2),
+        };
+        write_expect(&dir, &e);
+        dir
+    };
+
+    case("valid", "5 records with blobs and a key rotation K1 -> K2 at sequence 2; trust K1 only", raw(&chain), Some(good_cp.clone()), None);
+
+    // bad_signature: a signature byte flipped; and a field changed without re-signing.
+    let mut r = raw(&chain);
+    let n = r[1].len();
+    r[1][n - 10] ^= 0x01;
+    case("bad_signature", "one bit of record 1's signature flipped", r, Some(good_cp.clone()), Some(("bad_signature", Some(1), Some(1))));
+    let mut r = raw(&chain);
+    let pos = find(&r[3], b"LIVOX");
+    r[3][pos] = b'X';
+    case("bad_signature_field_edit", "sensor serial of record 3 edited without re-signing", r, Some(good_cp.clone()), Some(("bad_signature", Some(3), Some(3))));
+
+    // unknown / re-signed / revoked / retired keys.
+    let dir = case("unknown_key", "the regulator trusts another key", raw(&chain), Some(good_cp.clone()), Some(("unknown_key", Some(0), Some(0))));
+    let mut e = read_expect(&dir);
+    e.pubkeys = vec![hexkey(KX_SEED)];
+    write_expect(&dir, &e);
+    let forged = sign_chain(&d, &|_| kx.clone());
+    let forged_cp = checkpoint(DEVICE, &forged, 5, &kx);
+    let dir = case("resigned_other_key", "the whole chain re-signed end to end with an attacker key, whose public key is in the bundle", raw(&forged), Some(forged_cp), Some(("unknown_key", Some(0), Some(0))));
+    std::fs::write(
+        dir.join("bundle/keys").join(format!("{}.pub", hex::encode(key_id(&kx.verifying_key())))),
+        format!("{}\n", hexkey(KX_SEED)),
+    )
+    .expect("write attacker key");
+    let dir = case("revoked_key", "K1 is revoked in the trusted-keys file", raw(&chain), Some(good_cp.clone()), Some(("revoked_key", Some(0), Some(0))));
+    std::fs::write(dir.join("trusted-keys.txt"), format!("# revoked after a device theft\n{} revoked\n", hexkey(K1_SEED))).expect("trusted keys");
+    let mut e = read_expect(&dir);
+    e.pubkeys = vec![];
+    e.trusted_keys_file = true;
+    write_expect(&dir, &e);
+    let retired = sign_chain(&d, &|s| if s <= 3 { schedule(s.min(2)) } else { k2.clone() });
+    case("retired_key", "record 3 signed with K1 after the rotation to K2 at sequence 2", raw(&retired), Some(checkpoint(DEVICE, &retired, 5, &k2)), Some(("revoked_key", Some(3), Some(3))));
+
+    // genesis
+    case("wrong_genesis_missing", "record 0 removed: the chain starts at sequence 1", raw(&chain[1..]), Some(good_cp.clone()), Some(("wrong_genesis", Some(0), Some(1))));
+    let mut body0 = chain[0].record.body.clone();
+    body0.prev_hash = [0xab; 32];
+    let mut c = chain.clone();
+    c[0] = sign_one(&body0, &k1);
+    case("wrong_genesis_prev", "sequence 0 carries a non-zero prev_hash (validly signed)", raw(&c), Some(good_cp.clone()), Some(("wrong_genesis", Some(0), Some(0))));
+
+    // links and order
+    let mut body3 = chain[3].record.body.clone();
+    body3.prev_hash = chain[1].hash;
+    let mut c = chain.clone();
+    c[3] = sign_one(&body3, &k2);
+    case("prev_hash_mismatch", "record 3 validly signed but linked to record 1", raw(&c), Some(good_cp.clone()), Some(("prev_hash_mismatch", Some(3), Some(3))));
+    let mut r = raw(&chain);
+    r.remove(2);
+    case("sequence_gap", "record 2 withheld from the middle", r, Some(good_cp.clone()), Some(("sequence_gap", Some(2), Some(3))));
+    let mut r = raw(&chain);
+    r.swap(2, 3);
+    case("reordered", "records 2 and 3 swapped", r, Some(good_cp.clone()), Some(("sequence_gap", Some(2), Some(3))));
+    let mut r = raw(&chain);
+    r.insert(3, r[2].clone());
+    case("duplicate", "record 2 duplicated", r, Some(good_cp.clone()), Some(("sequence_regression", Some(3), Some(2))));
+    let mut r = raw(&chain);
+    r.push(r[1].clone());
+    case("replay", "an old record (1) replayed after the head", r, Some(good_cp.clone()), Some(("sequence_regression", Some(5), Some(1))));
+    let mut body3 = chain[3].record.body.clone();
+    body3.timestamp_ms = chain[2].record.body.timestamp_ms - 1;
+    let mut c = chain.clone();
+    c[3] = sign_one(&body3, &k2);
+    c[4] = sign_chain_from(&d[4], c[3].hash, &k2);
+    case("timestamp_regression", "record 3's timestamp is 1 ms before record 2's (validly signed)", raw(&c), Some(checkpoint(DEVICE, &c, 5, &k2)), Some(("timestamp_regression", Some(3), Some(3))));
+    let mut body2 = chain[2].record.body.clone();
+    body2.kind = RecordKind::Note;
+    body2.payload = b"a second story".to_vec();
+    let fork = sign_one(&body2, &k1);
+    let mut r = raw(&chain);
+    r.insert(3, fork.bytes.clone());
+    case("equivocation", "a second, different, validly signed record with sequence 2", r, Some(good_cp.clone()), Some(("equivocation", Some(3), Some(2))));
+    let other = sign_chain(&drafts("vessel-02"), &schedule);
+    let mut r = raw(&chain[..3]);
+    r.extend(raw(&other[3..]));
+    case("spliced_device", "records 3-4 taken from another device's chain", r, Some(good_cp.clone()), Some(("device_mismatch", Some(3), Some(3))));
+
+    // blobs
+    let report_hash = hex::encode(d[1].body.blobs[1].blake3);
+    let dir = case("blob_missing", "report.json of record 1 removed", raw(&chain), Some(good_cp.clone()), Some(("blob_missing", Some(1), Some(1))));
+    std::fs::remove_file(dir.join("bundle/blobs").join(&report_hash)).expect("rm blob");
+    let dir = case("blob_hash_mismatch", "one byte of report.json changed (same length)", raw(&chain), Some(good_cp.clone()), Some(("blob_hash_mismatch", Some(1), Some(1))));
+    let p = dir.join("bundle/blobs").join(&report_hash);
+    let mut b = std::fs::read(&p).expect("blob");
+    b[20] ^= 0x20;
+    std::fs::write(&p, b).expect("blob");
+    let dir = case("blob_length_mismatch", "a byte appended to report.json", raw(&chain), Some(good_cp.clone()), Some(("blob_length_mismatch", Some(1), Some(1))));
+    let mut b = d[1].blobs[1].1.clone();
+    b.push(b'\n');
+    std::fs::write(dir.join("bundle/blobs").join(&report_hash), b).expect("blob");
+
+    // bytes
+    let mut r = raw(&chain);
+    r[1][0] = b'X';
+    case("malformed", "record 1's magic changed", r, Some(good_cp.clone()), Some(("malformed", Some(1), None)));
+    let mut r = raw(&chain);
+    r[1].push(0);
+    case("trailing_bytes", "one byte appended inside record 1's frame", r, Some(good_cp.clone()), Some(("trailing_bytes", Some(1), None)));
+    let dir = case("truncated", "records.bin cut in the middle of the last record", raw(&chain), Some(good_cp.clone()), Some(("truncated", Some(4), Some(4))));
+    let p = dir.join("bundle/records.bin");
+    let b = std::fs::read(&p).expect("records");
+    std::fs::write(&p, &b[..b.len() - 30]).expect("records");
+    case("empty_chain", "records.bin holds no record", vec![], Some(good_cp.clone()), Some(("empty_chain", Some(0), None)));
+
+    // checkpoint
+    case("records_withheld", "the last record withheld (the checkpoint commits to 5)", raw(&chain[..4]), Some(good_cp.clone()), Some(("records_withheld", None, None)));
+    case("checkpoint_missing", "no checkpoint.txt", raw(&chain), None, Some(("checkpoint_missing", None, None)));
+    case("checkpoint_invalid", "checkpoint signed by an attacker key", raw(&chain), Some(checkpoint(DEVICE, &chain, 5, &kx)), Some(("checkpoint_invalid", None, None)));
+    case("checkpoint_mismatch", "checkpoint validly signed over a different 5-record history", raw(&chain), Some(checkpoint(DEVICE, &c, 5, &k2)), Some(("checkpoint_mismatch", None, None)));
+}
+
+/// Signs one draft linked to `prev` (keeps its sequence).
+fn sign_chain_from(d: &Draft, prev: [u8; 32], key: &SigningKey) -> SignedRecord {
+    let mut body = d.body.clone();
+    body.prev_hash = prev;
+    sign_one(&body, key)
+}
+
+fn find(hay: &[u8], needle: &[u8]) -> usize {
+    hay.windows(needle.len()).position(|w| w == needle).expect("needle present")
+}
+
+fn write_expect(dir: &Path, e: &Expect) {
+    let text = serde_json::to_string_pretty(e).expect("json") + "\n";
+    std::fs::write(dir.join("case.json"), text).expect("case.json");
+}
+
+/// Reads a case's `case.json`.
+pub fn read_expect(dir: &Path) -> Expect {
+    let text = std::fs::read_to_string(dir.join("case.json")).expect("case.json");
+    serde_json::from_str(&text).expect("case.json parses")
+}
