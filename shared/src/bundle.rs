@@ -314,6 +314,9 @@ pub fn verify_bundle(dir: &Path, trust: &TrustedKeys) -> Result<BundleReport, Bu
     };
     let chain = match verify_stream(&bytes, trust, &blobs) {
         Ok(chain) => chain,
+        Err((failure, _)) if failure.code == "io_error" => {
+            return Err(BundleError::Invalid(failure.message));
+        }
         Err((failure, verified)) => {
             report.records_verified = verified;
             report.failure = Some(failure);

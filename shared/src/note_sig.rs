@@ -43,7 +43,8 @@ pub enum NoteError {
         /// Verifier name.
         name: String,
     },
-    /// Two verifiers share both name and key ID, so signatures cannot be attributed.
+    /// Two verifiers with different keys share both name and key ID, so a signature cannot
+    /// be attributed.
     #[error("more than one verifier has name {name:?} and the same key ID")]
     AmbiguousVerifier {
         /// Verifier name.
@@ -213,7 +214,7 @@ pub fn verify_note(signed: &str, verifiers: &[NoteVerifier]) -> Result<VerifiedN
             unknown.push(sig.clone());
             continue;
         };
-        if matching.next().is_some() {
+        if matching.any(|other| other.key != v.key) {
             return Err(NoteError::AmbiguousVerifier {
                 name: sig.name.clone(),
             });

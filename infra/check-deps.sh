@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Architecture invariants that cargo can prove (see docs/ARCHITECTURE.md):
+# - proto does no I/O: no async runtime, database, HTTP or crypto crate in its dependency tree;
+# - the regulator's verifier (eds-shared, home of eds-verify) depends on no other workspace crate
+#   than eds-proto.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+fail=0
+proto_tree=$(cargo tree --locked -p eds-proto -e normal --prefix none)
+for banned in tokio sled hyper axum reqwest ed25519 blake3 sha2 rumqttc aws-; do
+  if grep -q "^$banned" <<<"$proto_tree"; then
+    echo "invariant broken: eds-proto depends on $banned"; fail=1
+  fi
+done
+shared_tree=$(cargo tree --locked -p eds-shared -e normal --prefix none)
+for banned in eds-edge eds-cloud sled tokio; do
+  if grep -q "^$banned" <<<"$shared_tree"; then
+    echo "invariant broken: eds-shared (eds-verify) depends on $banned"; fail=1
+  fi
+done
+[ "$fail" = 0 ] && echo "proto and shared dependency invariants hold"
+exit "$fail"

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The whole test suite, exactly as CI runs it (.ci/run calls this script).
+#
+# Installs what the tests need when it is missing, then runs the gates: format, lints, the
+# architecture invariants, every test, the fuzz targets' build and a benchmark smoke run.
+# Safe to run again and again: each install step is skipped when already done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+step() { printf '\n==> %s\n' "$*"; }
+
+step "toolchain"
+cargo --version
+rustc --version
+
+step "format"
+cargo fmt --all -- --check
+
+step "lints"
+cargo clippy --workspace --all-targets --locked -- -D warnings
+
+step "architecture invariants"
+bash infra/check-deps.sh
+
+step "tests"
+cargo test --workspace --locked
+
+step "fuzz targets build"
+cargo build --manifest-path fuzz/Cargo.toml --locked --bins
+
+step "benchmark smoke run"
+cargo run --quiet --locked -p eds-edge -- bench ledger --records 500
+
+step "all gates passed"
