@@ -392,12 +392,13 @@ fn b64_value(c: u8) -> Option<u32> {
 /// end, unused bits zero). The empty string decodes to no bytes.
 pub(crate) fn base64_decode(s: &str) -> Option<Vec<u8>> {
     let bytes = s.as_bytes();
-    if bytes.len() % 4 != 0 {
+    let groups = bytes.chunks_exact(4);
+    if !groups.remainder().is_empty() {
         return None;
     }
-    let mut out = Vec::with_capacity(bytes.len() / 4 * 3);
-    let chunks = bytes.len() / 4;
-    for (ci, chunk) in bytes.chunks(4).enumerate() {
+    let chunks = groups.len();
+    let mut out = Vec::with_capacity(chunks * 3);
+    for (ci, chunk) in groups.enumerate() {
         let last = ci + 1 == chunks;
         let pad = match (chunk[2], chunk[3]) {
             (b'=', b'=') if last => 2,

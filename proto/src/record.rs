@@ -440,8 +440,14 @@ impl RecordBody {
         };
         let field_at = at(r);
         let software_version = short_str(r, "software_version")?;
-        check_ascii("software_version", software_version.as_bytes(), 1, 64, false)
-            .map_err(|e| bad(field_at, e))?;
+        check_ascii(
+            "software_version",
+            software_version.as_bytes(),
+            1,
+            64,
+            false,
+        )
+        .map_err(|e| bad(field_at, e))?;
         let count_at = at(r);
         let count = r.u8("blob_count")? as usize;
         if count > MAX_BLOBS {

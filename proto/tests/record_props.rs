@@ -5,8 +5,18 @@ use eds_proto::record::{BlobDescriptor, DeviceId, Record, RecordBody, RecordKind
 use proptest::prelude::*;
 
 fn arb_record() -> impl Strategy<Value = Record> {
-    let blob = ("[a-z][a-z0-9_.-]{0,20}", "[a-z]{1,10}/[a-z0-9.+-]{1,20}", any::<u64>(), any::<[u8; 32]>())
-        .prop_map(|(name, media_type, length, blake3)| BlobDescriptor { name, media_type, length, blake3 });
+    let blob = (
+        "[a-z][a-z0-9_.-]{0,20}",
+        "[a-z]{1,10}/[a-z0-9.+-]{1,20}",
+        any::<u64>(),
+        any::<[u8; 32]>(),
+    )
+        .prop_map(|(name, media_type, length, blake3)| BlobDescriptor {
+            name,
+            media_type,
+            length,
+            blake3,
+        });
     (
         (
             prop::sample::select(RecordKind::ALL.to_vec()),
@@ -26,32 +36,41 @@ fn arb_record() -> impl Strategy<Value = Record> {
             any::<[u8; 32]>(),
         ),
     )
-        .prop_map(|((kind, dev, key_id, sequence, timestamp_ms, prev_hash), (serial, model, sw, mut blobs, payload, s1, s2))| {
-            blobs.sort_by(|a, b| a.name.cmp(&b.name));
-            blobs.dedup_by(|a, b| a.name == b.name);
-            let payload = if kind == RecordKind::KeyRotation { vec![7; 32] } else { payload };
-            let mut signature = [0u8; 64];
-            signature[..32].copy_from_slice(&s1);
-            signature[32..].copy_from_slice(&s2);
-            Record {
-                body: RecordBody {
-                    kind,
-                    device_id: DeviceId::new(dev).unwrap(),
-                    key_id,
-                    sequence,
-                    timestamp_ms,
-                    prev_hash,
-                    sensor_serial: serial,
-                    reference_model: model
-                        .filter(|(n, _)| n.len() <= 255)
-                        .map(|(name, blake3)| ReferenceModel { name, blake3 }),
-                    software_version: sw,
-                    blobs,
-                    payload,
-                },
-                signature,
-            }
-        })
+        .prop_map(
+            |(
+                (kind, dev, key_id, sequence, timestamp_ms, prev_hash),
+                (serial, model, sw, mut blobs, payload, s1, s2),
+            )| {
+                blobs.sort_by(|a, b| a.name.cmp(&b.name));
+                blobs.dedup_by(|a, b| a.name == b.name);
+                let payload = if kind == RecordKind::KeyRotation {
+                    vec![7; 32]
+                } else {
+                    payload
+                };
+                let mut signature = [0u8; 64];
+                signature[..32].copy_from_slice(&s1);
+                signature[32..].copy_from_slice(&s2);
+                Record {
+                    body: RecordBody {
+                        kind,
+                        device_id: DeviceId::new(dev).unwrap(),
+                        key_id,
+                        sequence,
+                        timestamp_ms,
+                        prev_hash,
+                        sensor_serial: serial,
+                        reference_model: model
+                            .filter(|(n, _)| n.len() <= 255)
+                            .map(|(name, blake3)| ReferenceModel { name, blake3 }),
+                        software_version: sw,
+                        blobs,
+                        payload,
+                    },
+                    signature,
+                }
+            },
+        )
 }
 
 proptest! {

@@ -373,8 +373,8 @@ fn verify_stream(
             0,
         )
     })?;
-    let mut count = 0u64;
-    for frame in frames {
+    for (count, frame) in frames.enumerate() {
+        let count = count as u64;
         let frame = frame.map_err(|e| {
             (
                 BundleFailure {
@@ -389,13 +389,20 @@ fn verify_stream(
         v.push(frame.bytes, blobs).map_err(|e| {
             let n = e.index as u64;
             let mut f = chain_failure(e);
-            f.message = format!("{f_msg} (frame at byte {})", frame.offset, f_msg = f.message);
+            f.message = format!(
+                "{f_msg} (frame at byte {})",
+                frame.offset,
+                f_msg = f.message
+            );
             (f, n)
         })?;
-        count += 1;
     }
     v.finish().map_err(|e| {
-        let n = if e.failure == Failure::Empty { 0 } else { e.index as u64 };
+        let n = if e.failure == Failure::Empty {
+            0
+        } else {
+            e.index as u64
+        };
         (chain_failure(e), n)
     })
 }
@@ -414,15 +421,17 @@ fn check_checkpoint(
         message,
     };
     let path = dir.join(CHECKPOINT_FILE);
-    let text = match std::fs::read_to_string(&path) {
-        Ok(t) => t,
-        Err(e) => {
-            return Err(fail(
+    let text =
+        match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) => return Err(fail(
                 "checkpoint_missing",
-                format!("{}: {e}: without a signed checkpoint, withheld records cannot be ruled out", path.display()),
-            ))
-        }
-    };
+                format!(
+                    "{}: {e}: without a signed checkpoint, withheld records cannot be ruled out",
+                    path.display()
+                ),
+            )),
+        };
     let origin = device_origin(chain.device_id().as_str());
     // Any key that signed the chain or that the trust set holds (unrevoked) may sign it.
     let mut keys: Vec<VerifyingKey> = chain.signing_keys().to_vec();
@@ -453,7 +462,10 @@ fn check_checkpoint(
         ));
     }
     if cp.size() == 0 {
-        return Err(fail("checkpoint_mismatch", "checkpoint of an empty tree".into()));
+        return Err(fail(
+            "checkpoint_mismatch",
+            "checkpoint of an empty tree".into(),
+        ));
     }
     let root = merkle::root(&leaves[..cp.size() as usize]);
     if &root != cp.root_hash() {

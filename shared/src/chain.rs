@@ -23,9 +23,7 @@
 //! one-by-one verification.
 
 use ed25519_dalek::{Signature, VerifyingKey};
-use eds_proto::record::{
-    Hash, KeyRotation, Record, RecordBody, RecordKind, GENESIS_PREV_HASH,
-};
+use eds_proto::record::{Hash, KeyRotation, Record, RecordBody, RecordKind, GENESIS_PREV_HASH};
 use eds_proto::{DecodeError, DeviceId, KeyId};
 
 use crate::keys::{key_id, KeyStatus, TrustedKeys};
@@ -77,7 +75,9 @@ pub enum Failure {
         found: u64,
     },
     /// A sequence number went back: the same record replayed or duplicated.
-    #[error("sequence regression: expected {expected}, found {found} (a copy of an earlier record)")]
+    #[error(
+        "sequence regression: expected {expected}, found {found} (a copy of an earlier record)"
+    )]
     SequenceRegression {
         /// Sequence expected.
         expected: u64,
@@ -255,6 +255,24 @@ impl VerifiedChain {
     }
 }
 
+/// A record that failed a check: its sequence, the failure and, for failures ordered after the
+/// signature check, the record's own signature job (which must pass for the failure to count).
+struct Rejected {
+    sequence: Option<u64>,
+    failure: Failure,
+    own_signature: Option<Pending>,
+}
+
+impl Rejected {
+    fn new(sequence: Option<u64>, failure: Failure, own_signature: Option<Pending>) -> Box<Self> {
+        Box::new(Rejected {
+            sequence,
+            failure,
+            own_signature,
+        })
+    }
+}
+
 struct Pending {
     index: usize,
     sequence: u64,
@@ -329,7 +347,12 @@ impl ChainVerifier {
                 }
                 Ok(())
             }
-            Err((sequence, failure, own_sig)) => {
+            Err(rejected) => {
+                let Rejected {
+                    sequence,
+                    failure,
+                    own_signature: own_sig,
+                } = *rejected;
                 // An earlier bad signature wins; so does this record's own bad signature when
                 // the failure comes after the signature check.
                 if let Some(p) = own_sig {
@@ -393,18 +416,17 @@ impl ChainVerifier {
     /// All checks of one record except the deferred signature. On failure returns the
     /// sequence, the failure and (for failures ordered after the signature) the record's own
     /// signature job, which must be checked first.
-    #[allow(clippy::type_complexity)]
     fn check(
         &mut self,
         index: usize,
         encoded: &[u8],
         blobs: &dyn BlobSource,
-    ) -> Result<(), (Option<u64>, Failure, Option<Pending>)> {
+    ) -> Result<(), Box<Rejected>> {
         let (record, body_len) =
-            Record::decode(encoded).map_err(|e| (None, Failure::Decode(e), None))?;
+            Record::decode(encoded).map_err(|e| Rejected::new(None, Failure::Decode(e), None))?;
         let Record { body, signature } = record;
         let seq = body.sequence;
-        let pre = |f: Failure| (Some(seq), f, None);
+        let pre = |f: Failure| Rejected::new(Some(seq), f, None);
 
         if let Some(dev) = &self.device {
             if *dev != body.device_id {
@@ -464,7 +486,7 @@ impl ChainVerifier {
             message: RecordBody::signing_message(&encoded[..body_len]),
             signature: Signature::from_bytes(&signature),
         };
-        let post = |f: Failure, job: Pending| Err((Some(seq), f, Some(job)));
+        let post = |f: Failure, job: Pending| Err(Rejected::new(Some(seq), f, Some(job)));
         if let Some(f) = equivocation {
             return post(f, job);
         }
@@ -547,7 +569,11 @@ impl ChainVerifier {
             });
         }
         // A key retired by the rotation at sequence `at` signed up to and including `at`.
-        if let Some((_, at)) = self.retired.iter().find(|(k, at)| *k == id && body.sequence > *at) {
+        if let Some((_, at)) = self
+            .retired
+            .iter()
+            .find(|(k, at)| *k == id && body.sequence > *at)
+        {
             return Err(Failure::RevokedKey {
                 key_id: id,
                 why: format!("retired by the key rotation at sequence {at}"),

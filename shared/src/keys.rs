@@ -202,7 +202,8 @@ impl TrustedKeys {
                 reason,
             };
             let mut parts = line.split_whitespace();
-            let key = parse_public_key(parts.next().unwrap_or("")).map_err(|e| err(e.to_string()))?;
+            let key =
+                parse_public_key(parts.next().unwrap_or("")).map_err(|e| err(e.to_string()))?;
             let status = match parts.next() {
                 None | Some("active") => KeyStatus::Active,
                 Some("revoked") => KeyStatus::Revoked,

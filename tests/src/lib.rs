@@ -15,7 +15,15 @@ pub fn bin(name: &str) -> PathBuf {
     BUILT.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "--bins", "-p", "eds-edge", "-p", "eds-shared"]);
+        cmd.args([
+            "build",
+            "--quiet",
+            "--bins",
+            "-p",
+            "eds-edge",
+            "-p",
+            "eds-shared",
+        ]);
         if dir.ends_with("release") {
             cmd.arg("--release");
         }

@@ -58,11 +58,41 @@ pub fn drafts(device: &str) -> Vec<Draft> {
     let mut out = Vec::new();
     for seq in 0..5u64 {
         let (kind, blobs, payload) = match seq {
-            0 => (RecordKind::MissionStart, vec![blob("mission.json", "application/json", b"{\"mission\":\"hull-2026-12\"}")], vec![]),
-            1 => (RecordKind::Report, vec![blob("heatmap.png", "image/png", png), blob("report.json", "application/json", report)], vec![]),
-            2 => (RecordKind::KeyRotation, vec![], KeyRotation { new_public_key: k2.to_bytes() }.encode()),
-            3 => (RecordKind::Flag, vec![], br#"{"deviation_mm":31.0,"class":"dent"}"#.to_vec()),
-            _ => (RecordKind::MissionEnd, vec![blob("summary.json", "application/json", b"{\"records\":5}")], vec![]),
+            0 => (
+                RecordKind::MissionStart,
+                vec![blob(
+                    "mission.json",
+                    "application/json",
+                    b"{\"mission\":\"hull-2026-12\"}",
+                )],
+                vec![],
+            ),
+            1 => (
+                RecordKind::Report,
+                vec![
+                    blob("heatmap.png", "image/png", png),
+                    blob("report.json", "application/json", report),
+                ],
+                vec![],
+            ),
+            2 => (
+                RecordKind::KeyRotation,
+                vec![],
+                KeyRotation {
+                    new_public_key: k2.to_bytes(),
+                }
+                .encode(),
+            ),
+            3 => (
+                RecordKind::Flag,
+                vec![],
+                br#"{"deviation_mm":31.0,"class":"dent"}"#.to_vec(),
+            ),
+            _ => (
+                RecordKind::MissionEnd,
+                vec![blob("summary.json", "application/json", b"{\"records\":5}")],
+                vec![],
+            ),
         };
         let (descs, contents): (Vec<_>, Vec<_>) = blobs.into_iter().unzip();
         out.push(Draft {
@@ -120,9 +150,13 @@ pub fn schedule(seq: u64) -> SigningKey {
 
 /// Signed checkpoint over `records` (the first `size` of them), by `key`.
 pub fn checkpoint(device: &str, records: &[SignedRecord], size: usize, key: &SigningKey) -> String {
-    let leaves: Vec<_> = records[..size].iter().map(|r| merkle::leaf_hash(&r.hash)).collect();
+    let leaves: Vec<_> = records[..size]
+        .iter()
+        .map(|r| merkle::leaf_hash(&r.hash))
+        .collect();
     let origin = device_origin(device);
-    let cp = Checkpoint::new(origin.clone(), size as u64, merkle::root(&leaves)).expect("checkpoint");
+    let cp =
+        Checkpoint::new(origin.clone(), size as u64, merkle::root(&leaves)).expect("checkpoint");
     sign_checkpoint(&cp, &origin, key).expect("sign checkpoint")
 }
 
@@ -139,7 +173,8 @@ pub fn write_bundle(dir: &Path, records: &[Vec<u8>], drafts: &[Draft], checkpoin
         }
     }
     for seed in [K1_SEED, K2_SEED] {
-        w.add_public_key(&SigningKey::from_bytes(&seed).verifying_key()).expect("key");
+        w.add_public_key(&SigningKey::from_bytes(&seed).verifying_key())
+            .expect("key");
     }
     if let Some(cp) = checkpoint {
         w.set_checkpoint(cp).expect("checkpoint");
@@ -180,7 +215,11 @@ pub fn write_all(out: &Path) {
     let raw = |c: &[SignedRecord]| c.iter().map(|r| r.bytes.clone()).collect::<Vec<_>>();
     let good_cp = checkpoint(DEVICE, &chain, 5, &k2);
 
-    let case = |name: &str, desc: &str, records: Vec<Vec<u8>>, cp: Option<String>, code: Option<(&str, Option<usize>, Option<u64>)>| {
+    let case = |name: &str,
+                desc: &str,
+                records: Vec<Vec<u8>>,
+                cp: Option<String>,
+                code: Option<(&str, Option<usize>, Option<u64>)>| {
         let dir = out.join(name);
         write_bundle(&dir.join("bundle"), &records, &d, cp.as_deref());
         let e = Expect {
@@ -196,20 +235,44 @@ pub fn write_all(out: &Path) {
         dir
     };
 
-    case("valid", "5 records with blobs and a key rotation K1 -> K2 at sequence 2; trust K1 only", raw(&chain), Some(good_cp.clone()), None);
+    case(
+        "valid",
+        "5 records with blobs and a key rotation K1 -> K2 at sequence 2; trust K1 only",
+        raw(&chain),
+        Some(good_cp.clone()),
+        None,
+    );
 
     // bad_signature: a signature byte flipped; and a field changed without re-signing.
     let mut r = raw(&chain);
     let n = r[1].len();
     r[1][n - 10] ^= 0x01;
-    case("bad_signature", "one bit of record 1's signature flipped", r, Some(good_cp.clone()), Some(("bad_signature", Some(1), Some(1))));
+    case(
+        "bad_signature",
+        "one bit of record 1's signature flipped",
+        r,
+        Some(good_cp.clone()),
+        Some(("bad_signature", Some(1), Some(1))),
+    );
     let mut r = raw(&chain);
     let pos = find(&r[3], b"LIVOX");
     r[3][pos] = b'X';
-    case("bad_signature_field_edit", "sensor serial of record 3 edited without re-signing", r, Some(good_cp.clone()), Some(("bad_signature", Some(3), Some(3))));
+    case(
+        "bad_signature_field_edit",
+        "sensor serial of record 3 edited without re-signing",
+        r,
+        Some(good_cp.clone()),
+        Some(("bad_signature", Some(3), Some(3))),
+    );
 
     // unknown / re-signed / revoked / retired keys.
-    let dir = case("unknown_key", "the regulator trusts another key", raw(&chain), Some(good_cp.clone()), Some(("unknown_key", Some(0), Some(0))));
+    let dir = case(
+        "unknown_key",
+        "the regulator trusts another key",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("unknown_key", Some(0), Some(0))),
+    );
     let mut e = read_expect(&dir);
     e.pubkeys = vec![hexkey(KX_SEED)];
     write_expect(&dir, &e);
@@ -217,73 +280,177 @@ pub fn write_all(out: &Path) {
     let forged_cp = checkpoint(DEVICE, &forged, 5, &kx);
     let dir = case("resigned_other_key", "the whole chain re-signed end to end with an attacker key, whose public key is in the bundle", raw(&forged), Some(forged_cp), Some(("unknown_key", Some(0), Some(0))));
     std::fs::write(
-        dir.join("bundle/keys").join(format!("{}.pub", hex::encode(key_id(&kx.verifying_key())))),
+        dir.join("bundle/keys")
+            .join(format!("{}.pub", hex::encode(key_id(&kx.verifying_key())))),
         format!("{}\n", hexkey(KX_SEED)),
     )
     .expect("write attacker key");
-    let dir = case("revoked_key", "K1 is revoked in the trusted-keys file", raw(&chain), Some(good_cp.clone()), Some(("revoked_key", Some(0), Some(0))));
-    std::fs::write(dir.join("trusted-keys.txt"), format!("# revoked after a device theft\n{} revoked\n", hexkey(K1_SEED))).expect("trusted keys");
+    let dir = case(
+        "revoked_key",
+        "K1 is revoked in the trusted-keys file",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("revoked_key", Some(0), Some(0))),
+    );
+    std::fs::write(
+        dir.join("trusted-keys.txt"),
+        format!(
+            "# revoked after a device theft\n{} revoked\n",
+            hexkey(K1_SEED)
+        ),
+    )
+    .expect("trusted keys");
     let mut e = read_expect(&dir);
     e.pubkeys = vec![];
     e.trusted_keys_file = true;
     write_expect(&dir, &e);
-    let retired = sign_chain(&d, &|s| if s <= 3 { schedule(s.min(2)) } else { k2.clone() });
-    case("retired_key", "record 3 signed with K1 after the rotation to K2 at sequence 2", raw(&retired), Some(checkpoint(DEVICE, &retired, 5, &k2)), Some(("revoked_key", Some(3), Some(3))));
+    let retired = sign_chain(&d, &|s| {
+        if s <= 3 {
+            schedule(s.min(2))
+        } else {
+            k2.clone()
+        }
+    });
+    case(
+        "retired_key",
+        "record 3 signed with K1 after the rotation to K2 at sequence 2",
+        raw(&retired),
+        Some(checkpoint(DEVICE, &retired, 5, &k2)),
+        Some(("revoked_key", Some(3), Some(3))),
+    );
 
     // genesis
-    case("wrong_genesis_missing", "record 0 removed: the chain starts at sequence 1", raw(&chain[1..]), Some(good_cp.clone()), Some(("wrong_genesis", Some(0), Some(1))));
+    case(
+        "wrong_genesis_missing",
+        "record 0 removed: the chain starts at sequence 1",
+        raw(&chain[1..]),
+        Some(good_cp.clone()),
+        Some(("wrong_genesis", Some(0), Some(1))),
+    );
     let mut body0 = chain[0].record.body.clone();
     body0.prev_hash = [0xab; 32];
     let mut c = chain.clone();
     c[0] = sign_one(&body0, &k1);
-    case("wrong_genesis_prev", "sequence 0 carries a non-zero prev_hash (validly signed)", raw(&c), Some(good_cp.clone()), Some(("wrong_genesis", Some(0), Some(0))));
+    case(
+        "wrong_genesis_prev",
+        "sequence 0 carries a non-zero prev_hash (validly signed)",
+        raw(&c),
+        Some(good_cp.clone()),
+        Some(("wrong_genesis", Some(0), Some(0))),
+    );
 
     // links and order
     let mut body3 = chain[3].record.body.clone();
     body3.prev_hash = chain[1].hash;
     let mut c = chain.clone();
     c[3] = sign_one(&body3, &k2);
-    case("prev_hash_mismatch", "record 3 validly signed but linked to record 1", raw(&c), Some(good_cp.clone()), Some(("prev_hash_mismatch", Some(3), Some(3))));
+    case(
+        "prev_hash_mismatch",
+        "record 3 validly signed but linked to record 1",
+        raw(&c),
+        Some(good_cp.clone()),
+        Some(("prev_hash_mismatch", Some(3), Some(3))),
+    );
     let mut r = raw(&chain);
     r.remove(2);
-    case("sequence_gap", "record 2 withheld from the middle", r, Some(good_cp.clone()), Some(("sequence_gap", Some(2), Some(3))));
+    case(
+        "sequence_gap",
+        "record 2 withheld from the middle",
+        r,
+        Some(good_cp.clone()),
+        Some(("sequence_gap", Some(2), Some(3))),
+    );
     let mut r = raw(&chain);
     r.swap(2, 3);
-    case("reordered", "records 2 and 3 swapped", r, Some(good_cp.clone()), Some(("sequence_gap", Some(2), Some(3))));
+    case(
+        "reordered",
+        "records 2 and 3 swapped",
+        r,
+        Some(good_cp.clone()),
+        Some(("sequence_gap", Some(2), Some(3))),
+    );
     let mut r = raw(&chain);
     r.insert(3, r[2].clone());
-    case("duplicate", "record 2 duplicated", r, Some(good_cp.clone()), Some(("sequence_regression", Some(3), Some(2))));
+    case(
+        "duplicate",
+        "record 2 duplicated",
+        r,
+        Some(good_cp.clone()),
+        Some(("sequence_regression", Some(3), Some(2))),
+    );
     let mut r = raw(&chain);
     r.push(r[1].clone());
-    case("replay", "an old record (1) replayed after the head", r, Some(good_cp.clone()), Some(("sequence_regression", Some(5), Some(1))));
+    case(
+        "replay",
+        "an old record (1) replayed after the head",
+        r,
+        Some(good_cp.clone()),
+        Some(("sequence_regression", Some(5), Some(1))),
+    );
     let mut body3 = chain[3].record.body.clone();
     body3.timestamp_ms = chain[2].record.body.timestamp_ms - 1;
     let mut c = chain.clone();
     c[3] = sign_one(&body3, &k2);
     c[4] = sign_chain_from(&d[4], c[3].hash, &k2);
-    case("timestamp_regression", "record 3's timestamp is 1 ms before record 2's (validly signed)", raw(&c), Some(checkpoint(DEVICE, &c, 5, &k2)), Some(("timestamp_regression", Some(3), Some(3))));
+    case(
+        "timestamp_regression",
+        "record 3's timestamp is 1 ms before record 2's (validly signed)",
+        raw(&c),
+        Some(checkpoint(DEVICE, &c, 5, &k2)),
+        Some(("timestamp_regression", Some(3), Some(3))),
+    );
     let mut body2 = chain[2].record.body.clone();
     body2.kind = RecordKind::Note;
     body2.payload = b"a second story".to_vec();
     let fork = sign_one(&body2, &k1);
     let mut r = raw(&chain);
     r.insert(3, fork.bytes.clone());
-    case("equivocation", "a second, different, validly signed record with sequence 2", r, Some(good_cp.clone()), Some(("equivocation", Some(3), Some(2))));
+    case(
+        "equivocation",
+        "a second, different, validly signed record with sequence 2",
+        r,
+        Some(good_cp.clone()),
+        Some(("equivocation", Some(3), Some(2))),
+    );
     let other = sign_chain(&drafts("vessel-02"), &schedule);
     let mut r = raw(&chain[..3]);
     r.extend(raw(&other[3..]));
-    case("spliced_device", "records 3-4 taken from another device's chain", r, Some(good_cp.clone()), Some(("device_mismatch", Some(3), Some(3))));
+    case(
+        "spliced_device",
+        "records 3-4 taken from another device's chain",
+        r,
+        Some(good_cp.clone()),
+        Some(("device_mismatch", Some(3), Some(3))),
+    );
 
     // blobs
     let report_hash = hex::encode(d[1].body.blobs[1].blake3);
-    let dir = case("blob_missing", "report.json of record 1 removed", raw(&chain), Some(good_cp.clone()), Some(("blob_missing", Some(1), Some(1))));
+    let dir = case(
+        "blob_missing",
+        "report.json of record 1 removed",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("blob_missing", Some(1), Some(1))),
+    );
     std::fs::remove_file(dir.join("bundle/blobs").join(&report_hash)).expect("rm blob");
-    let dir = case("blob_hash_mismatch", "one byte of report.json changed (same length)", raw(&chain), Some(good_cp.clone()), Some(("blob_hash_mismatch", Some(1), Some(1))));
+    let dir = case(
+        "blob_hash_mismatch",
+        "one byte of report.json changed (same length)",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("blob_hash_mismatch", Some(1), Some(1))),
+    );
     let p = dir.join("bundle/blobs").join(&report_hash);
     let mut b = std::fs::read(&p).expect("blob");
     b[20] ^= 0x20;
     std::fs::write(&p, b).expect("blob");
-    let dir = case("blob_length_mismatch", "a byte appended to report.json", raw(&chain), Some(good_cp.clone()), Some(("blob_length_mismatch", Some(1), Some(1))));
+    let dir = case(
+        "blob_length_mismatch",
+        "a byte appended to report.json",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("blob_length_mismatch", Some(1), Some(1))),
+    );
     let mut b = d[1].blobs[1].1.clone();
     b.push(b'\n');
     std::fs::write(dir.join("bundle/blobs").join(&report_hash), b).expect("blob");
@@ -291,21 +458,69 @@ pub fn write_all(out: &Path) {
     // bytes
     let mut r = raw(&chain);
     r[1][0] = b'X';
-    case("malformed", "record 1's magic changed", r, Some(good_cp.clone()), Some(("malformed", Some(1), None)));
+    case(
+        "malformed",
+        "record 1's magic changed",
+        r,
+        Some(good_cp.clone()),
+        Some(("malformed", Some(1), None)),
+    );
     let mut r = raw(&chain);
     r[1].push(0);
-    case("trailing_bytes", "one byte appended inside record 1's frame", r, Some(good_cp.clone()), Some(("trailing_bytes", Some(1), None)));
-    let dir = case("truncated", "records.bin cut in the middle of the last record", raw(&chain), Some(good_cp.clone()), Some(("truncated", Some(4), Some(4))));
+    case(
+        "trailing_bytes",
+        "one byte appended inside record 1's frame",
+        r,
+        Some(good_cp.clone()),
+        Some(("trailing_bytes", Some(1), None)),
+    );
+    let dir = case(
+        "truncated",
+        "records.bin cut in the middle of the last record",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("truncated", Some(4), Some(4))),
+    );
     let p = dir.join("bundle/records.bin");
     let b = std::fs::read(&p).expect("records");
     std::fs::write(&p, &b[..b.len() - 30]).expect("records");
-    case("empty_chain", "records.bin holds no record", vec![], Some(good_cp.clone()), Some(("empty_chain", Some(0), None)));
+    case(
+        "empty_chain",
+        "records.bin holds no record",
+        vec![],
+        Some(good_cp.clone()),
+        Some(("empty_chain", Some(0), None)),
+    );
 
     // checkpoint
-    case("records_withheld", "the last record withheld (the checkpoint commits to 5)", raw(&chain[..4]), Some(good_cp.clone()), Some(("records_withheld", None, None)));
-    case("checkpoint_missing", "no checkpoint.txt", raw(&chain), None, Some(("checkpoint_missing", None, None)));
-    case("checkpoint_invalid", "checkpoint signed by an attacker key", raw(&chain), Some(checkpoint(DEVICE, &chain, 5, &kx)), Some(("checkpoint_invalid", None, None)));
-    case("checkpoint_mismatch", "checkpoint validly signed over a different 5-record history", raw(&chain), Some(checkpoint(DEVICE, &c, 5, &k2)), Some(("checkpoint_mismatch", None, None)));
+    case(
+        "records_withheld",
+        "the last record withheld (the checkpoint commits to 5)",
+        raw(&chain[..4]),
+        Some(good_cp.clone()),
+        Some(("records_withheld", None, None)),
+    );
+    case(
+        "checkpoint_missing",
+        "no checkpoint.txt",
+        raw(&chain),
+        None,
+        Some(("checkpoint_missing", None, None)),
+    );
+    case(
+        "checkpoint_invalid",
+        "checkpoint signed by an attacker key",
+        raw(&chain),
+        Some(checkpoint(DEVICE, &chain, 5, &kx)),
+        Some(("checkpoint_invalid", None, None)),
+    );
+    case(
+        "checkpoint_mismatch",
+        "checkpoint validly signed over a different 5-record history",
+        raw(&chain),
+        Some(checkpoint(DEVICE, &c, 5, &k2)),
+        Some(("checkpoint_mismatch", None, None)),
+    );
 }
 
 /// Signs one draft linked to `prev` (keeps its sequence).
@@ -316,7 +531,9 @@ fn sign_chain_from(d: &Draft, prev: [u8; 32], key: &SigningKey) -> SignedRecord 
 }
 
 fn find(hay: &[u8], needle: &[u8]) -> usize {
-    hay.windows(needle.len()).position(|w| w == needle).expect("needle present")
+    hay.windows(needle.len())
+        .position(|w| w == needle)
+        .expect("needle present")
 }
 
 fn write_expect(dir: &Path, e: &Expect) {

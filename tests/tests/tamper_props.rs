@@ -5,19 +5,29 @@ use std::path::Path;
 
 use eds_shared::bundle::verify_bundle;
 use eds_shared::keys::{KeyStatus, TrustedKeys};
-use eds_tests::vectors::{checkpoint, drafts, schedule, sign_chain, write_bundle, DEVICE, K1_SEED, K2_SEED};
+use eds_tests::vectors::{
+    checkpoint, drafts, schedule, sign_chain, write_bundle, DEVICE, K1_SEED, K2_SEED,
+};
 use proptest::prelude::*;
 
 fn trust() -> TrustedKeys {
     let mut t = TrustedKeys::new();
-    t.insert(ed25519_dalek::SigningKey::from_bytes(&K1_SEED).verifying_key(), KeyStatus::Active);
+    t.insert(
+        ed25519_dalek::SigningKey::from_bytes(&K1_SEED).verifying_key(),
+        KeyStatus::Active,
+    );
     t
 }
 
 fn valid_bundle(dir: &Path) -> Vec<std::path::PathBuf> {
     let d = drafts(DEVICE);
     let chain = sign_chain(&d, &schedule);
-    let cp = checkpoint(DEVICE, &chain, chain.len(), &ed25519_dalek::SigningKey::from_bytes(&K2_SEED));
+    let cp = checkpoint(
+        DEVICE,
+        &chain,
+        chain.len(),
+        &ed25519_dalek::SigningKey::from_bytes(&K2_SEED),
+    );
     let raw: Vec<Vec<u8>> = chain.iter().map(|r| r.bytes.clone()).collect();
     write_bundle(dir, &raw, &d, Some(&cp));
     let mut targets = vec![dir.join("records.bin")];

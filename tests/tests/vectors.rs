@@ -23,7 +23,10 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -45,7 +48,11 @@ fn committed_vectors_equal_the_generator_output() {
     let got_names: Vec<_> = got.keys().collect();
     assert_eq!(want_names, got_names, "vector file sets differ");
     for (name, bytes) in &got {
-        assert!(want[name] == *bytes, "{} differs from the committed vector", name.display());
+        assert!(
+            want[name] == *bytes,
+            "{} differs from the committed vector",
+            name.display()
+        );
     }
 }
 
@@ -68,17 +75,34 @@ fn eds_verify_gives_every_case_its_expected_verdict() {
         let out = eds_tests::run("eds-verify", &argv);
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let stdout = String::from_utf8_lossy(&out.stdout);
-        assert_eq!(out.status.code(), Some(e.exit), "{name}: {stdout} {}", String::from_utf8_lossy(&out.stderr));
-        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|err| panic!("{name}: {err}: {stdout}"));
+        assert_eq!(
+            out.status.code(),
+            Some(e.exit),
+            "{name}: {stdout} {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_str(stdout.trim())
+            .unwrap_or_else(|err| panic!("{name}: {err}: {stdout}"));
         assert_eq!(v["valid"], serde_json::json!(e.exit == 0), "{name}");
         let f = &v["failure"];
         assert_eq!(f["code"].as_str(), e.code.as_deref(), "{name}: {f}");
         if e.code.is_some() {
-            assert_eq!(f["index"].as_u64(), e.index.map(|i| i as u64), "{name}: index {f}");
+            assert_eq!(
+                f["index"].as_u64(),
+                e.index.map(|i| i as u64),
+                "{name}: index {f}"
+            );
             assert_eq!(f["sequence"].as_u64(), e.sequence, "{name}: sequence {f}");
         }
         // The human-readable form names the same reason.
-        let human = eds_tests::run("eds-verify", &argv[..1].iter().chain(&argv[2..]).copied().collect::<Vec<_>>());
+        let human = eds_tests::run(
+            "eds-verify",
+            &argv[..1]
+                .iter()
+                .chain(&argv[2..])
+                .copied()
+                .collect::<Vec<_>>(),
+        );
         let text = String::from_utf8_lossy(&human.stdout);
         assert_eq!(human.status.code(), Some(e.exit), "{name}");
         if let Some(code) = &e.code {
@@ -98,7 +122,10 @@ fn eds_verify_cannot_run_without_keys_or_bundle() {
     let out = eds_tests::run("eds-verify", &[&v]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no trusted keys"));
-    let out = eds_tests::run("eds-verify", &["/nonexistent/bundle", "--pubkey", &"00".repeat(32)]);
+    let out = eds_tests::run(
+        "eds-verify",
+        &["/nonexistent/bundle", "--pubkey", &"00".repeat(32)],
+    );
     assert_eq!(out.status.code(), Some(2));
     let out = eds_tests::run("eds-verify", &[&v, "--pubkey", "xyz"]);
     assert_eq!(out.status.code(), Some(2));

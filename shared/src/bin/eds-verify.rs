@@ -66,8 +66,8 @@ fn run(args: &Args) -> anyhow::Result<bool> {
         );
     }
     if let Some(path) = &args.trusted_keys {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         for (id, (key, status)) in TrustedKeys::parse(&text, &path.display().to_string())?.iter() {
             let _ = id;
             trust.insert(*key, *status);
