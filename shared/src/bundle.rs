@@ -375,17 +375,25 @@ fn verify_stream(
     })?;
     for (count, frame) in frames.enumerate() {
         let count = count as u64;
-        let frame = frame.map_err(|e| {
-            (
-                BundleFailure {
-                    code: e.code(),
-                    index: Some(count as usize),
-                    sequence: Some(count),
-                    message: format!("{RECORDS_FILE}: {e}"),
-                },
-                count,
-            )
-        })?;
+        let frame = match frame {
+            Ok(f) => f,
+            Err(e) => {
+                // A bad signature earlier in the pending batch comes first.
+                v.flush().map_err(|e| {
+                    let n = e.index as u64;
+                    (chain_failure(e), n)
+                })?;
+                return Err((
+                    BundleFailure {
+                        code: e.code(),
+                        index: Some(count as usize),
+                        sequence: None,
+                        message: format!("{RECORDS_FILE}: {e}"),
+                    },
+                    count,
+                ));
+            }
+        };
         v.push(frame.bytes, blobs).map_err(|e| {
             let n = e.index as u64;
             let mut f = chain_failure(e);
@@ -422,8 +430,16 @@ fn check_checkpoint(
     };
     let path = dir.join(CHECKPOINT_FILE);
     let text =
-        match std::fs::read_to_string(&path) {
-            Ok(t) => t,
+        match std::fs::read(&path) {
+            Ok(bytes) => match String::from_utf8(bytes) {
+                Ok(t) => t,
+                Err(_) => {
+                    return Err(fail(
+                        "checkpoint_invalid",
+                        format!("{CHECKPOINT_FILE} is not UTF-8"),
+                    ))
+                }
+            },
             Err(e) => return Err(fail(
                 "checkpoint_missing",
                 format!(
@@ -433,8 +449,10 @@ fn check_checkpoint(
             )),
         };
     let origin = device_origin(chain.device_id().as_str());
-    // Any key that signed the chain or that the trust set holds (unrevoked) may sign it.
+    // Any key that signed the chain, the key in force at its end (possibly introduced by a
+    // final rotation and not used yet), or a trusted active key may sign it.
     let mut keys: Vec<VerifyingKey> = chain.signing_keys().to_vec();
+    keys.push(*chain.active_key());
     keys.extend(
         trust
             .iter()

@@ -273,6 +273,7 @@ impl Rejected {
     }
 }
 
+#[derive(Clone)]
 struct Pending {
     index: usize,
     sequence: u64,
@@ -282,11 +283,17 @@ struct Pending {
 }
 
 /// Verifies a chain record by record; see the module docs for the order of checks.
+///
+/// Cloning is cheap enough to verify a batch tentatively (the clone holds the record hashes).
+#[derive(Clone)]
 pub struct ChainVerifier {
+    check_blobs: bool,
     trust: TrustedKeys,
     /// Keys retired by rotation: key id → sequence of the rotation record.
     retired: Vec<(KeyId, u64)>,
     used_keys: Vec<VerifyingKey>,
+    /// Keys introduced by rotation records, in order.
+    rotated_keys: Vec<VerifyingKey>,
     active: Option<KeyId>,
     device: Option<DeviceId>,
     hashes: Vec<Hash>,
@@ -310,9 +317,11 @@ impl ChainVerifier {
     /// rotation records signed by a trusted key introduce).
     pub fn new(trust: TrustedKeys) -> Self {
         ChainVerifier {
+            check_blobs: true,
             trust,
             retired: Vec::new(),
             used_keys: Vec::new(),
+            rotated_keys: Vec::new(),
             active: None,
             device: None,
             hashes: Vec::new(),
@@ -321,6 +330,49 @@ impl ChainVerifier {
             pending: Vec::with_capacity(BATCH),
             failed: None,
         }
+    }
+
+    /// Skips step 8 (blob presence, length and hash): for ingest, where records arrive before
+    /// their blobs and each blob is checked against its descriptor when it is uploaded.
+    pub fn without_blob_checks(mut self) -> Self {
+        self.check_blobs = false;
+        self
+    }
+
+    /// Marks a key revoked from now on: later records signed by it fail with `revoked_key`.
+    /// (Ingest replays stored records under the keys valid when they were accepted, then applies
+    /// the registry's revocations.)
+    pub fn revoke_key(&mut self, key: &VerifyingKey) {
+        self.trust.insert(*key, KeyStatus::Revoked);
+    }
+
+    /// Number of records accepted so far (the next expected sequence).
+    pub fn next_sequence(&self) -> u64 {
+        self.hashes.len() as u64
+    }
+
+    /// Record hashes accepted so far, in sequence order.
+    pub fn record_hashes(&self) -> &[Hash] {
+        &self.hashes
+    }
+
+    /// Every key that signed an accepted record, in order of first use.
+    pub fn signing_keys(&self) -> &[VerifyingKey] {
+        &self.used_keys
+    }
+
+    /// Hash of the last accepted record.
+    pub fn head_hash(&self) -> Option<Hash> {
+        self.hashes.last().copied()
+    }
+
+    /// Verifies the signatures still pending in the current batch now. After `Ok`, every
+    /// record pushed so far is fully verified.
+    pub fn flush(&mut self) -> Result<(), ChainError> {
+        if let Some(e) = &self.failed {
+            return Err(e.clone());
+        }
+        self.flush_signatures()
     }
 
     fn fail(&mut self, index: usize, sequence: Option<u64>, failure: Failure) -> ChainError {
@@ -468,13 +520,22 @@ impl ChainVerifier {
         let key = self.key_for(&body).map_err(pre)?;
         let rotated_in = if body.kind == RecordKind::KeyRotation {
             let rot = KeyRotation::decode(&body.payload).expect("checked by the decoder");
-            let key = VerifyingKey::from_bytes(&rot.new_public_key).map_err(|_| {
+            let bad = |reason: String| {
                 pre(Failure::Decode(DecodeError::Invalid {
                     offset: body_len - body.payload.len(),
                     field: "payload",
-                    reason: "key_rotation payload is not a valid Ed25519 public key".into(),
+                    reason,
                 }))
-            })?;
+            };
+            let key = crate::keys::public_key_from_bytes(&rot.new_public_key)
+                .map_err(|e| bad(format!("key_rotation key is not usable: {e}")))?;
+            let new_id = key_id(&key);
+            if new_id == body.key_id {
+                return Err(bad("key_rotation introduces the key already in force".into()));
+            }
+            if self.retired.iter().any(|(k, _)| *k == new_id) {
+                return Err(bad("key_rotation re-introduces a retired key".into()));
+            }
             Some(key)
         } else {
             None
@@ -511,7 +572,7 @@ impl ChainVerifier {
                 job,
             );
         }
-        for b in &body.blobs {
+        for b in body.blobs.iter().filter(|_| self.check_blobs) {
             let f = match blobs.stat(&b.blake3) {
                 Err(e) => Some(Failure::Io(format!("{}: {e}", b.name))),
                 Ok(None) => Some(Failure::BlobMissing {
@@ -544,13 +605,10 @@ impl ChainVerifier {
         self.active = Some(body.key_id);
         if let Some(new_key) = rotated_in {
             let new_id = key_id(&new_key);
-            if self.trust.get(&new_id).is_none() {
-                self.trust.insert(new_key, KeyStatus::Active);
-            }
-            if new_id != body.key_id {
-                self.retired.push((body.key_id, seq));
-                self.active = Some(new_id);
-            }
+            self.trust.insert(new_key, KeyStatus::Active);
+            self.rotated_keys.push(new_key);
+            self.retired.push((body.key_id, seq));
+            self.active = Some(new_id);
         }
         self.hashes.push(hash);
         self.last_ts = body.timestamp_ms;

@@ -135,10 +135,24 @@ fn parse_hex32(s: &str, what: &str) -> Result<[u8; 32], KeyError> {
 /// Parses a public key given as 64 hex digits.
 pub fn parse_public_key(s: &str) -> Result<VerifyingKey, KeyError> {
     let bytes = parse_hex32(s, "public key")?;
-    VerifyingKey::from_bytes(&bytes).map_err(|e| KeyError::Format {
+    public_key_from_bytes(&bytes).map_err(|reason| KeyError::Format {
         what: "public key".into(),
-        reason: format!("not a valid Ed25519 point: {e}"),
+        reason,
     })
+}
+
+/// An Ed25519 public key that EdgeSentry accepts: a canonical point encoding (RFC 8032
+/// §5.1.3: y < p, and not x = 0 with the sign bit set, checked by re-encoding) that is not of
+/// small order.
+pub fn public_key_from_bytes(bytes: &[u8; 32]) -> Result<VerifyingKey, String> {
+    let key = VerifyingKey::from_bytes(bytes).map_err(|e| format!("not an Ed25519 point: {e}"))?;
+    if key.to_edwards().compress().as_bytes() != bytes {
+        return Err("not the canonical encoding of its point".into());
+    }
+    if key.is_weak() {
+        return Err("a point of small order (weak key)".into());
+    }
+    Ok(key)
 }
 
 /// Status of a trusted key.
@@ -164,8 +178,13 @@ impl TrustedKeys {
     }
 
     /// Adds a key.
+    /// Adds a key. A key listed twice is revoked if either listing revokes it: a revocation
+    /// cannot be undone by listing the key again.
     pub fn insert(&mut self, key: VerifyingKey, status: KeyStatus) {
-        self.keys.insert(key_id(&key), (key, status));
+        let entry = self.keys.entry(key_id(&key)).or_insert((key, status));
+        if status == KeyStatus::Revoked {
+            entry.1 = KeyStatus::Revoked;
+        }
     }
 
     /// Looks a key up by id.

@@ -479,7 +479,7 @@ pub fn write_all(out: &Path) {
         "records.bin cut in the middle of the last record",
         raw(&chain),
         Some(good_cp.clone()),
-        Some(("truncated", Some(4), Some(4))),
+        Some(("truncated", Some(4), None)),
     );
     let p = dir.join("bundle/records.bin");
     let b = std::fs::read(&p).expect("records");
@@ -491,6 +491,44 @@ pub fn write_all(out: &Path) {
         Some(good_cp.clone()),
         Some(("empty_chain", Some(0), None)),
     );
+
+    // signature and key edge cases
+    let mut r = raw(&chain);
+    add_order_to_s(&mut r[1]);
+    case("non_reduced_s", "record 1's S replaced by S + L (same signature modulo L, not reduced)", r, Some(good_cp.clone()), Some(("bad_signature", Some(1), Some(1))));
+    let dir = case("not_current_key", "record 3 signed by a key the regulator trusts (KX) that is not the chain's current key", raw(&sign_chain(&d, &|s| if s == 3 { kx.clone() } else { schedule(s) })), Some(good_cp.clone()), Some(("unknown_key", Some(3), Some(3))));
+    let mut e = read_expect(&dir);
+    e.pubkeys.push(hexkey(KX_SEED));
+    write_expect(&dir, &e);
+    let mut dr = d.clone();
+    dr[2].body.payload = vec![0u8; 32]; // y = 0: a point of small order
+    let weak = sign_chain(&dr, &schedule);
+    case("rotation_weak_key", "the rotation at sequence 2 introduces a small-order (weak) key", raw(&weak), Some(good_cp.clone()), Some(("malformed", Some(2), Some(2))));
+    let mut dr = d.clone();
+    dr[2].body.payload = SigningKey::from_bytes(&K1_SEED).verifying_key().to_bytes().to_vec();
+    let selfrot = sign_chain(&dr, &|s| schedule(s.min(2)));
+    case("rotation_to_same_key", "the rotation at sequence 2 introduces the key already in force", raw(&selfrot), Some(good_cp.clone()), Some(("malformed", Some(2), Some(2))));
+    let mut r = raw(&chain);
+    let n = r[3].len();
+    r[3][n - 1] ^= 0x01;
+    let dir = case("bad_signature_then_truncated", "record 3's signature broken and the last record cut: the earlier failure is reported", r, Some(good_cp.clone()), Some(("bad_signature", Some(3), Some(3))));
+    let p = dir.join("bundle/records.bin");
+    let b = std::fs::read(&p).expect("records");
+    std::fs::write(&p, &b[..b.len() - 30]).expect("records");
+    let dir = case("frame_length_out_of_range", "record 2's frame length prefix set to 200000", raw(&chain), Some(good_cp.clone()), Some(("malformed", Some(2), None)));
+    let p = dir.join("bundle/records.bin");
+    let mut b = std::fs::read(&p).expect("records");
+    let off = 8 + 4 + chain[0].bytes.len() + 4 + chain[1].bytes.len();
+    b[off..off + 4].copy_from_slice(&200_000u32.to_be_bytes());
+    std::fs::write(&p, &b).expect("records");
+    let dir = case("bad_stream_magic", "records.bin does not start with EDSRECS1", raw(&chain), Some(good_cp.clone()), Some(("malformed", None, None)));
+    let p = dir.join("bundle/records.bin");
+    let mut b = std::fs::read(&p).expect("records");
+    b[7] = b'2';
+    std::fs::write(&p, &b).expect("records");
+    case("valid_stale_checkpoint", "valid: the checkpoint covers only the first 4 of 5 records (the last one is not protected against withholding)", raw(&chain), Some(checkpoint(DEVICE, &chain, 4, &k2)), None);
+    let last_rot = sign_chain(&d[..3], &schedule);
+    case("valid_rotation_last", "valid: the chain ends with the rotation; the checkpoint is signed by the new key K2, which has signed no record yet", raw(&last_rot), Some(checkpoint(DEVICE, &last_rot, 3, &k2)), None);
 
     // checkpoint
     case(
@@ -528,6 +566,23 @@ fn sign_chain_from(d: &Draft, prev: [u8; 32], key: &SigningKey) -> SignedRecord 
     let mut body = d.body.clone();
     body.prev_hash = prev;
     sign_one(&body, key)
+}
+
+/// Adds the group order L to the signature's S (little-endian, bytes 32..64 of the signature at
+/// the record's end): the same value modulo L, but not reduced.
+fn add_order_to_s(record: &mut [u8]) {
+    const L: [u8; 32] = [
+        0xed, 0xd3, 0xf5, 0x5c, 0x1a, 0x63, 0x12, 0x58, 0xd6, 0x9c, 0xf7, 0xa2, 0xde, 0xf9, 0xde,
+        0x14, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x10,
+    ];
+    let n = record.len();
+    let s = &mut record[n - 32..];
+    let mut carry = 0u16;
+    for i in 0..32 {
+        let v = s[i] as u16 + L[i] as u16 + carry;
+        s[i] = v as u8;
+        carry = v >> 8;
+    }
 }
 
 fn find(hay: &[u8], needle: &[u8]) -> usize {
