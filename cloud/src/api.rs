@@ -1,0 +1,259 @@
+//! The HTTP API (axum). Routes, bodies and error codes: docs/api.md and docs/openapi.yaml.
+//!
+//! Every route has a body limit; every error is `{"error": {"code", "message", ...}}` with a
+//! stable code; internal details of storage failures are logged, not returned.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post, put};
+use axum::{Json, Router};
+use serde::Deserialize;
+
+use crate::blobs::parse_hash;
+use crate::config::Limits;
+use crate::gate::{Gate, GateError};
+
+/// Shared state of the handlers.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The verification gate.
+    pub gate: Arc<Gate>,
+    /// Body limits.
+    pub limits: Limits,
+    /// Start time, for `/healthz`.
+    pub started: Instant,
+}
+
+/// Media type of record streams.
+pub const RECORDS_MEDIA_TYPE: &str = "application/vnd.edgesentry.records";
+
+/// An error response.
+#[derive(Debug)]
+pub struct AppError(GateError);
+
+impl From<GateError> for AppError {
+    fn from(e: GateError) -> Self {
+        AppError(e)
+    }
+}
+
+impl IntoResponse for AppError {
+    fn into_response(self) -> Response {
+        let e = self.0;
+        let status = StatusCode::from_u16(e.status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+        let message = if status.is_server_error() {
+            tracing::error!(code = e.code(), error = %e, "request failed");
+            match e {
+                GateError::Store(_) => "the object store is unavailable; retry later".to_string(),
+                _ => "internal error; see the server log".to_string(),
+            }
+        } else {
+            e.to_string()
+        };
+        let mut body = serde_json::json!({"error": {"code": e.code(), "message": message}});
+        if let Some(i) = e.index() {
+            body["error"]["index"] = i.into();
+        }
+        if let Some(s) = e.sequence() {
+            body["error"]["sequence"] = s.into();
+        }
+        let mut resp = (status, Json(body)).into_response();
+        if status == StatusCode::SERVICE_UNAVAILABLE {
+            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+        }
+        resp
+    }
+}
+
+type ApiResult<T> = Result<T, AppError>;
+
+/// The router.
+pub fn app(state: AppState) -> Router {
+    let l = state.limits;
+    let small = DefaultBodyLimit::max(64 * 1024);
+    Router::new()
+        .route(
+            "/v1/devices/{device}/records",
+            post(submit_records).layer(DefaultBodyLimit::max(l.max_batch_bytes)).get(get_records),
+        )
+        .route("/v1/devices/{device}/head", get(head))
+        .route("/v1/devices/{device}/checkpoints", post(post_checkpoint).layer(small))
+        .route("/v1/devices/{device}/checkpoint", get(get_checkpoint))
+        .route("/v1/devices/{device}/proof", get(proof))
+        .route("/v1/devices/{device}/bundle", get(bundle))
+        .route("/v1/blobs/{hash}", get(blob_status))
+        .route(
+            "/v1/blobs/{hash}/chunks/{offset}",
+            put(put_chunk).layer(DefaultBodyLimit::max(l.max_chunk_bytes)),
+        )
+        .route("/v1/blobs/{hash}/content", get(blob_content))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .layer(small)
+        .layer(axum::middleware::from_fn_with_state(state.clone(), count_requests))
+        .with_state(state)
+}
+
+async fn count_requests(
+    State(s): State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let route = req
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".into());
+    let method = req.method().clone();
+    let resp = next.run(req).await;
+    s.gate.metrics.inc(&format!(
+        "eds_http_requests_total{{method=\"{method}\",route=\"{route}\",status=\"{}\"}}",
+        resp.status().as_u16()
+    ));
+    resp
+}
+
+async fn submit_records(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    let outcome = s.gate.submit(&device, &body).await?;
+    Ok(Json(outcome).into_response())
+}
+
+#[derive(Debug, Deserialize)]
+struct RangeQuery {
+    #[serde(default)]
+    from: u64,
+    to: Option<u64>,
+}
+
+async fn get_records(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    Query(q): Query<RangeQuery>,
+) -> ApiResult<Response> {
+    let bytes = s.gate.records_stream(&device, q.from, q.to).await?;
+    Ok(([(header::CONTENT_TYPE, RECORDS_MEDIA_TYPE)], bytes).into_response())
+}
+
+async fn head(State(s): State<AppState>, Path(device): Path<String>) -> ApiResult<Response> {
+    match s.gate.head(&device).await? {
+        Some(h) => Ok(Json(h).into_response()),
+        None => Err(GateError::NotFound {
+            code: "no_records",
+            message: format!("no records stored for {device:?}"),
+        }
+        .into()),
+    }
+}
+
+async fn post_checkpoint(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    body: String,
+) -> ApiResult<Response> {
+    Ok(Json(s.gate.countersign(&device, &body).await?).into_response())
+}
+
+async fn get_checkpoint(State(s): State<AppState>, Path(device): Path<String>) -> ApiResult<Response> {
+    match s.gate.latest_checkpoint(&device, None).await? {
+        Some((_, text)) => Ok(([(header::CONTENT_TYPE, "text/plain; charset=utf-8")], text).into_response()),
+        None => Err(GateError::NotFound {
+            code: "no_checkpoint",
+            message: format!("no countersigned checkpoint for {device:?} yet"),
+        }
+        .into()),
+    }
+}
+
+#[derive(Debug, Deserialize)]
+struct ProofQuery {
+    sequence: u64,
+    size: Option<u64>,
+}
+
+async fn proof(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    Query(q): Query<ProofQuery>,
+) -> ApiResult<Response> {
+    Ok(Json(s.gate.inclusion_proof(&device, q.sequence, q.size).await?).into_response())
+}
+
+#[derive(Debug, Deserialize)]
+struct BundleQuery {
+    to: Option<u64>,
+}
+
+async fn bundle(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    Query(q): Query<BundleQuery>,
+) -> ApiResult<Response> {
+    let tar = s.gate.export_bundle(&device, q.to).await?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/x-tar".to_string()),
+            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{device}-bundle.tar\"")),
+        ],
+        tar,
+    )
+        .into_response())
+}
+
+async fn blob_status(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {
+    Ok(Json(s.gate.blob_status(&parse_hash(&hash)?).await?).into_response())
+}
+
+async fn put_chunk(
+    State(s): State<AppState>,
+    Path((hash, offset)): Path<(String, u64)>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    Ok(Json(s.gate.put_chunk(&parse_hash(&hash)?, offset, body).await?).into_response())
+}
+
+async fn blob_content(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {
+    let bytes = s.gate.blob_content(&parse_hash(&hash)?).await?;
+    Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
+}
+
+async fn healthz(State(s): State<AppState>) -> Response {
+    Json(serde_json::json!({
+        "status": "ok",
+        "uptime_s": s.started.elapsed().as_secs(),
+        "version": env!("CARGO_PKG_VERSION"),
+        "store": s.gate.store().backend(),
+    }))
+    .into_response()
+}
+
+async fn readyz(State(s): State<AppState>) -> Response {
+    match s.gate.store().list("records/", None, 1).await {
+        Ok(_) => Json(serde_json::json!({"status": "ready"})).into_response(),
+        Err(e) => {
+            tracing::warn!(error = %e, "store not ready");
+            (
+                StatusCode::SERVICE_UNAVAILABLE,
+                Json(serde_json::json!({"error": {"code": "storage_unavailable", "message": "the object store does not answer"}})),
+            )
+                .into_response()
+        }
+    }
+}
+
+async fn metrics(State(s): State<AppState>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        s.gate.metrics.render(),
+    )
+        .into_response()
+}

@@ -1,0 +1,247 @@
+//! `eds-cloud serve --config FILE`: the TOML configuration (docs/api.md § Configuration).
+//!
+//! Every field has a default except the device registry, so the smallest useful file is a
+//! `[[devices]]` list; the store then is a local WORM directory and no broker or queue is used.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// The whole configuration.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Address to listen on.
+    #[serde(default = "default_listen")]
+    pub listen: SocketAddr,
+    /// Secret key file (`eds keygen` format) with which the cloud countersigns checkpoints.
+    /// Created on first start when missing.
+    #[serde(default = "default_cloud_key")]
+    pub cloud_key: PathBuf,
+    /// Signed-note key name of the cloud's countersignatures.
+    #[serde(default = "default_cloud_name")]
+    pub cloud_name: String,
+    /// Object store.
+    #[serde(default)]
+    pub store: StoreConfig,
+    /// Request size limits.
+    #[serde(default)]
+    pub limits: Limits,
+    /// Where device keys come from besides `[[devices]]`: a registry object in the store.
+    #[serde(default)]
+    pub registry_object: Option<String>,
+    /// Devices and their keys.
+    #[serde(default)]
+    pub devices: Vec<DeviceConfig>,
+    /// Flag fan-out.
+    #[serde(default)]
+    pub flags: FlagsConfig,
+}
+
+/// Which store to use.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum StoreConfig {
+    /// A local WORM directory.
+    Local {
+        /// Root folder.
+        #[serde(default = "default_store_dir")]
+        dir: PathBuf,
+    },
+    /// S3 with Object Lock.
+    S3(S3Config),
+}
+
+impl Default for StoreConfig {
+    fn default() -> Self {
+        StoreConfig::Local {
+            dir: default_store_dir(),
+        }
+    }
+}
+
+/// S3 bucket settings.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct S3Config {
+    /// Bucket (created with Object Lock enabled by infra/terraform, or by `create_bucket`).
+    pub bucket: String,
+    /// Endpoint URL for S3-compatible servers (moto, MinIO); AWS when absent.
+    #[serde(default)]
+    pub endpoint: Option<String>,
+    /// Region.
+    #[serde(default = "default_region")]
+    pub region: String,
+    /// Path-style addressing (needed by moto and MinIO).
+    #[serde(default = "default_true")]
+    pub force_path_style: bool,
+    /// COMPLIANCE retention of evidence objects, in days.
+    #[serde(default = "default_retention_days")]
+    pub retention_days: u32,
+    /// Create the bucket (with Object Lock) at start if it does not exist: for development.
+    #[serde(default)]
+    pub create_bucket: bool,
+}
+
+/// Request body limits, in bytes.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    /// Largest record batch.
+    #[serde(default = "default_batch_bytes")]
+    pub max_batch_bytes: usize,
+    /// Largest blob chunk.
+    #[serde(default = "default_chunk_bytes")]
+    pub max_chunk_bytes: usize,
+    /// Largest blob.
+    #[serde(default = "default_blob_bytes")]
+    pub max_blob_bytes: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_batch_bytes: default_batch_bytes(),
+            max_chunk_bytes: default_chunk_bytes(),
+            max_blob_bytes: default_blob_bytes(),
+        }
+    }
+}
+
+/// One device of the registry.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceConfig {
+    /// Device id.
+    pub id: String,
+    /// Its keys.
+    pub keys: Vec<DeviceKey>,
+}
+
+/// A device key.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceKey {
+    /// Ed25519 public key, 64 hex digits.
+    pub public_key: String,
+    /// `active` (default) or `revoked`.
+    #[serde(default = "default_status")]
+    pub status: String,
+}
+
+/// Flag fan-out settings; a sink that is not configured is not used.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlagsConfig {
+    /// MQTT broker.
+    #[serde(default)]
+    pub mqtt: Option<MqttConfig>,
+    /// SQS queue.
+    #[serde(default)]
+    pub sqs: Option<SqsConfig>,
+    /// Seconds between outbox scans (the retry period when a sink is down).
+    #[serde(default = "default_retry_secs")]
+    pub retry_interval_secs: u64,
+}
+
+/// MQTT broker.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MqttConfig {
+    /// Host name or address.
+    pub host: String,
+    /// Port.
+    #[serde(default = "default_mqtt_port")]
+    pub port: u16,
+    /// Client id.
+    #[serde(default = "default_client_id")]
+    pub client_id: String,
+}
+
+/// SQS queue.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SqsConfig {
+    /// Queue URL (a FIFO queue: deduplicated by record hash).
+    pub queue_url: String,
+    /// Endpoint URL for SQS-compatible servers (moto).
+    #[serde(default)]
+    pub endpoint: Option<String>,
+    /// Region.
+    #[serde(default = "default_region")]
+    pub region: String,
+}
+
+fn default_listen() -> SocketAddr {
+    "127.0.0.1:8080".parse().expect("literal")
+}
+fn default_cloud_key() -> PathBuf {
+    PathBuf::from("eds-cloud-data/cloud.key")
+}
+fn default_cloud_name() -> String {
+    "edgesentry/cloud".into()
+}
+fn default_store_dir() -> PathBuf {
+    PathBuf::from("eds-cloud-data/store")
+}
+fn default_region() -> String {
+    "us-east-1".into()
+}
+fn default_true() -> bool {
+    true
+}
+fn default_retention_days() -> u32 {
+    3650
+}
+fn default_batch_bytes() -> usize {
+    8 << 20
+}
+fn default_chunk_bytes() -> usize {
+    4 << 20
+}
+fn default_blob_bytes() -> u64 {
+    1 << 30
+}
+fn default_status() -> String {
+    "active".into()
+}
+fn default_retry_secs() -> u64 {
+    2
+}
+fn default_mqtt_port() -> u16 {
+    1883
+}
+fn default_client_id() -> String {
+    format!("eds-cloud-{}", std::process::id())
+}
+
+impl Config {
+    /// Reads and parses a config file; errors name the file and the offending key.
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// Parses config text.
+    pub fn parse(text: &str) -> Result<Self, toml::de::Error> {
+        toml::from_str(text)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn minimal_config_uses_local_store_and_unknown_keys_are_refused() {
+        let c = Config::parse("[[devices]]\nid = \"d\"\nkeys = []\n").unwrap();
+        assert!(matches!(c.store, StoreConfig::Local { .. }));
+        assert!(c.flags.mqtt.is_none());
+        let e = Config::parse("lisen = \"x\"\n").unwrap_err().to_string();
+        assert!(e.contains("lisen"), "{e}");
+        let c = Config::parse("[store]\nkind = \"s3\"\nbucket = \"b\"\nendpoint = \"http://127.0.0.1:5000\"\n").unwrap();
+        assert!(matches!(c.store, StoreConfig::S3(S3Config { retention_days: 3650, .. })));
+    }
+}

@@ -1,0 +1,515 @@
+//! The verification gate: every record is re-verified with `eds-shared`'s `ChainVerifier`
+//! against the device registry before anything is written, and the store's create-if-absent
+//! writes make the stored chain the single source of truth.
+//!
+//! Per device the gate caches a verifier holding the stored chain's state (head, record hashes,
+//! current key). The cache is derived from the store (replaying `records/{device}/`), so a
+//! restarted or second replica rebuilds the same state; whenever a write finds the key taken
+//! (another replica won the race) the cache is dropped and rebuilt.
+//!
+//! A batch is verified completely on a copy of the state before the first write; a rejected
+//! batch writes nothing (except the evidence of an equivocation).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use bytes::Bytes;
+use ed25519_dalek::SigningKey;
+use eds_proto::record::{Hash, Record, RecordKind};
+use eds_proto::stream;
+use eds_shared::chain::{ChainError, ChainVerifier, Failure, NoBlobs};
+use eds_shared::sign::record_hash;
+use serde::Serialize;
+use tokio::sync::Mutex;
+
+use crate::flags::{FlagEvent, Outbox};
+use crate::layout;
+use crate::metrics::Metrics;
+use crate::registry::Registry;
+use crate::store::{ObjectClass, ObjectStore, PutOutcome, StoreError};
+
+/// Why a request was refused. `code()` is the stable machine code, `status()` the HTTP status.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GateError {
+    /// The device is not in the registry.
+    #[error("device {0:?} is not registered")]
+    UnknownDevice(String),
+    /// The body is not a well-formed record stream.
+    #[error("record #{index}: {message}")]
+    Malformed {
+        /// `malformed`, `truncated` or `trailing_bytes`.
+        code: &'static str,
+        /// Position in the batch.
+        index: usize,
+        /// Details.
+        message: String,
+    },
+    /// A record failed verification.
+    #[error("{0} (record numbers count from 0 within the batch)")]
+    Rejected(ChainError),
+    /// A different record is already stored for this sequence; both are kept as evidence.
+    #[error("equivocation at sequence {sequence}: stored {}, received {}", hex::encode(.stored), hex::encode(.received))]
+    Equivocation {
+        /// Position in the batch.
+        index: usize,
+        /// Sequence number.
+        sequence: u64,
+        /// Hash of the stored record.
+        stored: Hash,
+        /// Hash of the refused record.
+        received: Hash,
+    },
+    /// A checkpoint was refused.
+    #[error("{message}")]
+    Checkpoint {
+        /// Stable code.
+        code: &'static str,
+        /// Details.
+        message: String,
+    },
+    /// A blob operation was refused.
+    #[error("{message}")]
+    Blob {
+        /// Stable code.
+        code: &'static str,
+        /// Details.
+        message: String,
+    },
+    /// Something asked for does not exist.
+    #[error("{message}")]
+    NotFound {
+        /// Stable code.
+        code: &'static str,
+        /// Details.
+        message: String,
+    },
+    /// The store failed; the request may be retried.
+    #[error("{0}")]
+    Store(#[from] StoreError),
+    /// The stored chain does not verify (should never happen; investigate).
+    #[error("stored chain of {device:?} does not verify: {error}")]
+    StoredChainInvalid {
+        /// Device.
+        device: String,
+        /// First failure.
+        error: ChainError,
+    },
+}
+
+impl GateError {
+    /// Stable machine-readable code (docs/api.md § Errors).
+    pub fn code(&self) -> &'static str {
+        match self {
+            GateError::UnknownDevice(_) => "unknown_device",
+            GateError::Malformed { code, .. } => code,
+            GateError::Rejected(e) => e.code(),
+            GateError::Equivocation { .. } => "equivocation",
+            GateError::Checkpoint { code, .. }
+            | GateError::Blob { code, .. }
+            | GateError::NotFound { code, .. } => code,
+            GateError::Store(_) => "storage_unavailable",
+            GateError::StoredChainInvalid { .. } => "stored_chain_invalid",
+        }
+    }
+
+    /// HTTP status.
+    pub fn status(&self) -> u16 {
+        match self {
+            GateError::UnknownDevice(_) | GateError::NotFound { .. } => 404,
+            GateError::Malformed { .. } => 400,
+            GateError::Rejected(_) => 422,
+            GateError::Equivocation { .. } => 409,
+            GateError::Checkpoint { code, .. } if *code == "records_missing" => 409,
+            GateError::Checkpoint { .. } => 422,
+            GateError::Blob { code, .. } if *code == "blob_too_large" => 413,
+            GateError::Blob { code, .. } if *code == "blob_not_referenced" => 409,
+            GateError::Blob { .. } => 422,
+            GateError::Store(_) => 503,
+            GateError::StoredChainInvalid { .. } => 500,
+        }
+    }
+
+    /// Position of the offending record in the batch, when there is one.
+    pub fn index(&self) -> Option<usize> {
+        match self {
+            GateError::Malformed { index, .. } | GateError::Equivocation { index, .. } => {
+                Some(*index)
+            }
+            GateError::Rejected(e) => Some(e.index),
+            _ => None,
+        }
+    }
+
+    /// Sequence of the offending record, when known.
+    pub fn sequence(&self) -> Option<u64> {
+        match self {
+            GateError::Equivocation { sequence, .. } => Some(*sequence),
+            GateError::Rejected(e) => e.sequence,
+            _ => None,
+        }
+    }
+}
+
+/// What happened to one record of a batch.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct RecordResult {
+    /// Sequence number.
+    pub sequence: u64,
+    /// Record hash, hex.
+    pub record_hash: String,
+    /// `stored` (written now) or `duplicate` (already stored, identical).
+    pub status: &'static str,
+}
+
+/// The answer to a batch.
+#[derive(Debug, Clone, Serialize)]
+pub struct BatchOutcome {
+    /// Per record, in batch order.
+    pub results: Vec<RecordResult>,
+    /// Records written now.
+    pub stored: usize,
+    /// Records that were already stored.
+    pub duplicates: usize,
+    /// The device head after the batch.
+    pub head: Option<Head>,
+}
+
+/// A device's stored head.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct Head {
+    /// Sequence of the last stored record.
+    pub sequence: u64,
+    /// Its record hash, hex.
+    pub record_hash: String,
+    /// Number of stored records.
+    pub records: u64,
+}
+
+type DeviceSlot = Arc<Mutex<Option<ChainVerifier>>>;
+
+/// The gate. Cheap to share (`Arc`).
+#[derive(Debug)]
+pub struct Gate {
+    pub(crate) store: Arc<dyn ObjectStore>,
+    pub(crate) registry: Registry,
+    pub(crate) cloud_key: SigningKey,
+    pub(crate) cloud_name: String,
+    pub(crate) outbox: Option<Arc<Outbox>>,
+    pub(crate) metrics: Arc<Metrics>,
+    pub(crate) max_blob_bytes: u64,
+    devices: std::sync::Mutex<HashMap<String, DeviceSlot>>,
+}
+
+impl Gate {
+    /// A gate over `store`.
+    pub fn new(
+        store: Arc<dyn ObjectStore>,
+        registry: Registry,
+        cloud_key: SigningKey,
+        cloud_name: String,
+        outbox: Option<Arc<Outbox>>,
+        metrics: Arc<Metrics>,
+    ) -> Self {
+        Gate {
+            store,
+            registry,
+            cloud_key,
+            cloud_name,
+            outbox,
+            metrics,
+            max_blob_bytes: u64::MAX,
+            devices: std::sync::Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// Refuses blob uploads longer than `n` bytes (`blob_too_large`).
+    pub fn with_max_blob_bytes(mut self, n: u64) -> Self {
+        self.max_blob_bytes = n;
+        self
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Arc<dyn ObjectStore> {
+        &self.store
+    }
+
+    pub(crate) fn slot(&self, device: &str) -> Result<DeviceSlot, GateError> {
+        if !self.registry.contains(device) {
+            return Err(GateError::UnknownDevice(device.to_owned()));
+        }
+        let mut map = self.devices.lock().expect("device map lock");
+        Ok(map.entry(device.to_owned()).or_default().clone())
+    }
+
+    /// Rebuilds a device's verifier state from the stored records.
+    async fn load(&self, device: &str) -> Result<ChainVerifier, GateError> {
+        let trust = self
+            .registry
+            .replay_trust(device)
+            .ok_or_else(|| GateError::UnknownDevice(device.to_owned()))?;
+        let mut v = ChainVerifier::new(trust).without_blob_checks();
+        let prefix = layout::records_prefix(device);
+        let mut after: Option<String> = None;
+        loop {
+            let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
+            let Some(last) = keys.last().cloned() else { break };
+            for key in &keys {
+                let bytes = self.store.get(key).await?.ok_or_else(|| {
+                    StoreError::Backend(format!("{key} listed but not readable"))
+                })?;
+                v.push(&bytes, &NoBlobs)
+                    .map_err(|error| GateError::StoredChainInvalid {
+                        device: device.to_owned(),
+                        error,
+                    })?;
+            }
+            after = Some(last);
+        }
+        v.flush().map_err(|error| GateError::StoredChainInvalid {
+            device: device.to_owned(),
+            error,
+        })?;
+        for k in self.registry.revoked(device) {
+            v.revoke_key(&k);
+        }
+        self.metrics.inc("eds_device_state_loads_total");
+        Ok(v)
+    }
+
+    /// Runs `f` with the device's (loaded) verifier state.
+    pub(crate) async fn with_state<T>(
+        &self,
+        device: &str,
+        f: impl FnOnce(&ChainVerifier) -> T,
+    ) -> Result<T, GateError> {
+        let slot = self.slot(device)?;
+        let mut guard = slot.lock().await;
+        if guard.is_none() {
+            *guard = Some(self.load(device).await?);
+        }
+        Ok(f(guard.as_ref().expect("loaded")))
+    }
+
+    /// The stored head of a device.
+    pub async fn head(&self, device: &str) -> Result<Option<Head>, GateError> {
+        self.with_state(device, head_of).await
+    }
+
+    /// Verifies and stores a batch (a record stream: docs/formats.md §3).
+    pub async fn submit(&self, device: &str, body: &[u8]) -> Result<BatchOutcome, GateError> {
+        let slot = self.slot(device)?;
+        let mut guard = slot.lock().await;
+        if guard.is_none() {
+            *guard = Some(self.load(device).await?);
+        }
+        let result = self.submit_locked(device, body, &mut guard).await;
+        match &result {
+            Ok(o) => {
+                self.metrics.add("eds_records_stored_total", o.stored as u64);
+                self.metrics.add("eds_records_duplicate_total", o.duplicates as u64);
+            }
+            Err(e) => self.metrics.inc(&format!("eds_records_rejected_total{{code=\"{}\"}}", e.code())),
+        }
+        result
+    }
+
+    async fn submit_locked(
+        &self,
+        device: &str,
+        body: &[u8],
+        state: &mut Option<ChainVerifier>,
+    ) -> Result<BatchOutcome, GateError> {
+        let current = state.as_ref().expect("loaded");
+        let frames = parse_frames(body)?;
+        // 1. Verify the whole batch on a copy of the state.
+        let mut next = current.clone();
+        let base = next.next_sequence() as usize;
+        let mut pushed_at: Vec<usize> = Vec::new(); // batch index of each record pushed
+        let to_batch = |e: ChainError, pushed_at: &[usize]| {
+            let mut e = e;
+            e.index = pushed_at.get(e.index - base).copied().unwrap_or(e.index - base);
+            e
+        };
+        let mut plan: Vec<(u64, Hash, bool, Record)> = Vec::with_capacity(frames.len());
+        for (index, bytes) in frames.iter().enumerate() {
+            let (record, _) = Record::decode(bytes).map_err(|e| GateError::Malformed {
+                code: e.code(),
+                index,
+                message: e.to_string(),
+            })?;
+            let seq = record.body.sequence;
+            if record.body.device_id.as_str() != device {
+                return Err(GateError::Rejected(ChainError {
+                    index,
+                    sequence: Some(seq),
+                    failure: Failure::DeviceMismatch {
+                        expected: device.to_owned(),
+                        found: record.body.device_id.to_string(),
+                    },
+                }));
+            }
+            let hash = record_hash(bytes);
+            if seq < next.next_sequence() && next.record_hashes()[seq as usize] == hash {
+                plan.push((seq, hash, false, record));
+                continue;
+            }
+            pushed_at.push(index);
+            match next.push(bytes, &NoBlobs) {
+                Ok(()) => plan.push((seq, hash, true, record)),
+                Err(e) if e.failure.code() == "equivocation" => {
+                    let stored = next.record_hashes()[seq as usize];
+                    return Err(self.equivocation(device, index, seq, stored, hash, bytes).await);
+                }
+                Err(e) => return Err(GateError::Rejected(to_batch(e, &pushed_at))),
+            }
+        }
+        next.flush()
+            .map_err(|e| GateError::Rejected(to_batch(e, &pushed_at)))?;
+
+        // 2. Write. Records first (create-if-absent), then their side effects.
+        let mut results = Vec::with_capacity(plan.len());
+        let (mut stored, mut duplicates) = (0, 0);
+        for (index, ((seq, hash, new, record), bytes)) in plan.iter().zip(&frames).enumerate() {
+            let mut status = "duplicate";
+            if *new {
+                let key = layout::record(device, *seq);
+                match self
+                    .store
+                    .put_if_absent(&key, Bytes::copy_from_slice(bytes), ObjectClass::Evidence)
+                    .await
+                {
+                    Ok(PutOutcome::Created) => status = "stored",
+                    Ok(PutOutcome::Exists) => {
+                        // Another replica stored this sequence first: the store decides.
+                        *state = None;
+                        let other = self.store.get(&key).await?.unwrap_or_default();
+                        if record_hash(&other) != *hash {
+                            let e = self
+                                .equivocation(device, index, *seq, record_hash(&other), *hash, bytes)
+                                .await;
+                            return Err(e);
+                        }
+                    }
+                    Err(e) => {
+                        *state = None;
+                        return Err(e.into());
+                    }
+                }
+            }
+            self.side_effects(device, record, hash).await?;
+            if status == "stored" {
+                stored += 1;
+            } else {
+                duplicates += 1;
+            }
+            results.push(RecordResult {
+                sequence: *seq,
+                record_hash: hex::encode(hash),
+                status,
+            });
+        }
+        let head = head_of(&next);
+        if state.is_some() {
+            *state = Some(next);
+        }
+        Ok(BatchOutcome {
+            results,
+            stored,
+            duplicates,
+            head,
+        })
+    }
+
+    /// Idempotent follow-ups of a stored record: blob references (which authorise uploads) and,
+    /// for flags, the outbox entry. Re-run for duplicates so a crash between the record write
+    /// and these never loses them.
+    async fn side_effects(&self, device: &str, record: &Record, hash: &Hash) -> Result<(), GateError> {
+        for b in &record.body.blobs {
+            let reference = serde_json::json!({
+                "device_id": device,
+                "sequence": record.body.sequence,
+                "name": b.name,
+                "media_type": b.media_type,
+                "length": b.length,
+            });
+            self.store
+                .put_if_absent(
+                    &layout::blobref(&b.blake3),
+                    Bytes::from(reference.to_string()),
+                    ObjectClass::Evidence,
+                )
+                .await?;
+        }
+        if record.body.kind == RecordKind::Flag {
+            if let Some(outbox) = &self.outbox {
+                outbox.enqueue(&FlagEvent::from_record(record, hash)).await?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Keeps the refused record as evidence, raises the alert and builds the error.
+    async fn equivocation(
+        &self,
+        device: &str,
+        index: usize,
+        sequence: u64,
+        stored: Hash,
+        received: Hash,
+        bytes: &[u8],
+    ) -> GateError {
+        let key = layout::equivocation(device, sequence, &received);
+        if let Err(e) = self
+            .store
+            .put_if_absent(&key, Bytes::copy_from_slice(bytes), ObjectClass::Evidence)
+            .await
+        {
+            tracing::error!(%device, sequence, error = %e, "could not store equivocation evidence");
+        }
+        self.metrics.inc("eds_equivocations_total");
+        tracing::error!(
+            alert = "equivocation",
+            %device,
+            sequence,
+            stored = %hex::encode(stored),
+            received = %hex::encode(received),
+            evidence = %key,
+            "ALERT: device signed two different records for one sequence"
+        );
+        GateError::Equivocation {
+            index,
+            sequence,
+            stored,
+            received,
+        }
+    }
+}
+
+fn head_of(v: &ChainVerifier) -> Option<Head> {
+    v.head_hash().map(|h| Head {
+        sequence: v.next_sequence() - 1,
+        record_hash: hex::encode(h),
+        records: v.next_sequence(),
+    })
+}
+
+fn parse_frames(body: &[u8]) -> Result<Vec<&[u8]>, GateError> {
+    let malformed = |index: usize, e: eds_proto::DecodeError| GateError::Malformed {
+        code: e.code(),
+        index,
+        message: e.to_string(),
+    };
+    let mut out = Vec::new();
+    for f in stream::frames(body).map_err(|e| malformed(0, e))? {
+        out.push(f.map_err(|e| malformed(out.len(), e))?.bytes);
+    }
+    if out.is_empty() {
+        return Err(GateError::Rejected(ChainError {
+            index: 0,
+            sequence: None,
+            failure: Failure::Empty,
+        }));
+    }
+    Ok(out)
+}

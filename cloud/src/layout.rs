@@ -1,0 +1,99 @@
+//! The object key layout, shared by every store backend (docs/api.md § Storage layout).
+//!
+//! ```text
+//! records/{device}/{seq:020}                   evidence  one encoded record
+//! equivocations/{device}/{seq:020}/{hash}      evidence  a second, different record for a stored sequence
+//! blobs/{blake3}                               evidence  blob content
+//! blobrefs/{blake3}                            evidence  JSON {device, sequence, name, length}: the record that first referenced it
+//! checkpoints/{device}/{size:020}              evidence  device checkpoint countersigned by the cloud
+//! uploads/{blake3}/{offset:020}-{len:020}      state     a received chunk of a blob upload
+//! outbox/{record_hash}                         state     a flag waiting to be published
+//! delivered/{sink}/{record_hash}               state     marker: the flag reached that sink
+//! ```
+//!
+//! Sequence numbers and sizes are zero-padded to 20 digits so that lexicographic order is
+//! numeric order. Hashes are lower-case hex.
+
+/// Key of a stored record.
+pub fn record(device: &str, seq: u64) -> String {
+    format!("records/{device}/{seq:020}")
+}
+
+/// Prefix of a device's records.
+pub fn records_prefix(device: &str) -> String {
+    format!("records/{device}/")
+}
+
+/// Parses the sequence out of a record key.
+pub fn record_seq(key: &str) -> Option<u64> {
+    key.rsplit('/').next()?.parse().ok()
+}
+
+/// Key of an equivocating record kept as evidence.
+pub fn equivocation(device: &str, seq: u64, hash: &[u8; 32]) -> String {
+    format!("equivocations/{device}/{seq:020}/{}", hex::encode(hash))
+}
+
+/// Key of a blob's content.
+pub fn blob(hash: &[u8; 32]) -> String {
+    format!("blobs/{}", hex::encode(hash))
+}
+
+/// Key of the reference that authorises a blob upload.
+pub fn blobref(hash: &[u8; 32]) -> String {
+    format!("blobrefs/{}", hex::encode(hash))
+}
+
+/// Key of a countersigned checkpoint.
+pub fn checkpoint(device: &str, size: u64) -> String {
+    format!("checkpoints/{device}/{size:020}")
+}
+
+/// Prefix of a device's checkpoints.
+pub fn checkpoints_prefix(device: &str) -> String {
+    format!("checkpoints/{device}/")
+}
+
+/// Key of an uploaded chunk of `len` bytes at `offset`.
+pub fn upload_chunk(hash: &[u8; 32], offset: u64, len: u64) -> String {
+    format!("uploads/{}/{offset:020}-{len:020}", hex::encode(hash))
+}
+
+/// Parses `(offset, len)` out of an upload chunk key.
+pub fn upload_chunk_range(key: &str) -> Option<(u64, u64)> {
+    let (o, l) = key.rsplit('/').next()?.split_once('-')?;
+    Some((o.parse().ok()?, l.parse().ok()?))
+}
+
+/// Prefix of a blob's uploaded chunks.
+pub fn upload_prefix(hash: &[u8; 32]) -> String {
+    format!("uploads/{}/", hex::encode(hash))
+}
+
+/// Key of a pending flag.
+pub fn outbox(record_hash: &[u8; 32]) -> String {
+    format!("outbox/{}", hex::encode(record_hash))
+}
+
+/// Prefix of all pending flags.
+pub const OUTBOX_PREFIX: &str = "outbox/";
+
+/// Key of a delivery marker.
+pub fn delivered(sink: &str, record_hash: &[u8; 32]) -> String {
+    format!("delivered/{sink}/{}", hex::encode(record_hash))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn record_keys_sort_numerically_and_parse_back() {
+        let a = record("d", 9);
+        let b = record("d", 10);
+        assert!(a < b);
+        assert_eq!(record_seq(&b), Some(10));
+        crate::store::validate_key(&a).unwrap();
+        crate::store::validate_key(&equivocation("d", 1, &[0xab; 32])).unwrap();
+    }
+}

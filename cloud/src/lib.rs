@@ -1,0 +1,26 @@
+//! EdgeSentry cloud ingest (`eds-cloud`): re-verifies every record, stores it WORM, fans flags
+//! out, countersigns checkpoints. Map (docs/ARCHITECTURE.md has the invariants):
+//!
+//! - [`config`]: the TOML configuration.
+//! - [`registry`]: device id → keys (active / revoked).
+//! - [`gate`]: the verification gate and batch ingest (the heart).
+//! - [`blobs`]: resumable, reference-checked blob uploads.
+//! - [`receipts`]: checkpoint countersigning (receipts) and inclusion proofs.
+//! - [`export`]: record ranges and evidence bundles.
+//! - [`api`]: the axum router; [`server`]: wiring and `serve`.
+//! - [`layout`]: object key layout; [`store`]: S3 Object Lock and local WORM backends.
+//! - [`flags`]: durable outbox, MQTT and SQS sinks; [`metrics`]: Prometheus text.
+#![forbid(unsafe_code)]
+
+pub mod api;
+pub mod blobs;
+pub mod config;
+pub mod export;
+pub mod flags;
+pub mod gate;
+pub mod layout;
+pub mod metrics;
+pub mod receipts;
+pub mod registry;
+pub mod server;
+pub mod store;

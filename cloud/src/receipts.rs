@@ -1,0 +1,176 @@
+//! Checkpoints and receipts: a device submits its signed checkpoint (C2SP tlog-checkpoint over
+//! its record hashes); the cloud checks it against the stored chain, countersigns it with its
+//! own key (an extra signed-note signature line under `cloud_name`) and stores it. The
+//! countersigned note is the edge's receipt: proof that the cloud holds every record up to
+//! that size. Inclusion proofs are served against any stored checkpoint size.
+
+use bytes::Bytes;
+use eds_shared::bundle::device_origin;
+use eds_shared::merkle;
+use eds_shared::note_sig::{add_signature, verify_checkpoint, NoteVerifier};
+use serde::Serialize;
+
+use crate::gate::{Gate, GateError};
+use crate::layout;
+use crate::store::ObjectClass;
+
+/// A countersigned checkpoint.
+#[derive(Debug, Clone, Serialize)]
+pub struct Receipt {
+    /// Device.
+    pub device_id: String,
+    /// Tree size (records covered).
+    pub size: u64,
+    /// Merkle root, hex.
+    pub root: String,
+    /// The signed note, with the device's and the cloud's signatures.
+    pub checkpoint: String,
+    /// The cloud's public key, hex (verify the countersignature with it).
+    pub cloud_public_key: String,
+    /// The cloud's signed-note key name.
+    pub cloud_name: String,
+}
+
+/// An RFC 6962 inclusion proof of one record.
+#[derive(Debug, Clone, Serialize)]
+pub struct InclusionProof {
+    /// Device.
+    pub device_id: String,
+    /// Record sequence (= leaf index).
+    pub sequence: u64,
+    /// Tree size the proof is for.
+    pub tree_size: u64,
+    /// Record hash (the leaf data), hex.
+    pub record_hash: String,
+    /// Leaf hash `SHA-256(0x00 || record_hash)`, hex.
+    pub leaf_hash: String,
+    /// Proof hashes, hex, leaf to root.
+    pub proof: Vec<String>,
+    /// Root of the tree of `tree_size`, hex.
+    pub root: String,
+}
+
+fn cp_err(code: &'static str, message: String) -> GateError {
+    GateError::Checkpoint { code, message }
+}
+
+impl Gate {
+    /// Verifies a device checkpoint against the stored chain, countersigns and stores it.
+    pub async fn countersign(&self, device: &str, signed: &str) -> Result<Receipt, GateError> {
+        let origin = device_origin(device);
+        let (keys, hashes) = self
+            .with_state(device, |v| (v.signing_keys().to_vec(), v.record_hashes().to_vec()))
+            .await?;
+        let verifiers: Vec<NoteVerifier> = keys
+            .into_iter()
+            .filter_map(|k| NoteVerifier::new(origin.clone(), k).ok())
+            .collect();
+        let cp = verify_checkpoint(signed, &verifiers).map_err(|e| {
+            cp_err(
+                "checkpoint_invalid",
+                format!("checkpoint is not signed by a key of {device:?}'s chain: {e}"),
+            )
+        })?;
+        if cp.origin() != origin {
+            return Err(cp_err("checkpoint_invalid", format!("origin {:?} is not {origin:?}", cp.origin())));
+        }
+        let n = hashes.len() as u64;
+        if cp.size() > n {
+            return Err(cp_err(
+                "records_missing",
+                format!("checkpoint covers {} records, {n} are stored: push the records first", cp.size()),
+            ));
+        }
+        if cp.size() == 0 {
+            return Err(cp_err("checkpoint_mismatch", "checkpoint of an empty tree".into()));
+        }
+        let leaves: Vec<_> = hashes[..cp.size() as usize].iter().map(|h| merkle::leaf_hash(h)).collect();
+        let root = merkle::root(&leaves);
+        if &root != cp.root_hash() {
+            return Err(cp_err(
+                "checkpoint_mismatch",
+                format!("checkpoint root for size {} differs from the stored chain's", cp.size()),
+            ));
+        }
+        let cosigned = add_signature(signed, &self.cloud_name, &self.cloud_key)
+            .map_err(|e| cp_err("checkpoint_invalid", e.to_string()))?;
+        let key = layout::checkpoint(device, cp.size());
+        self.store
+            .put_if_absent(&key, Bytes::from(cosigned.clone()), ObjectClass::Evidence)
+            .await?;
+        // If another replica stored it first, serve the stored text.
+        let stored = self.store.get(&key).await?.map(|b| String::from_utf8_lossy(&b).into_owned());
+        self.metrics.inc("eds_checkpoints_countersigned_total");
+        Ok(Receipt {
+            device_id: device.to_owned(),
+            size: cp.size(),
+            root: hex::encode(root),
+            checkpoint: stored.unwrap_or(cosigned),
+            cloud_public_key: hex::encode(self.cloud_key.verifying_key().as_bytes()),
+            cloud_name: self.cloud_name.clone(),
+        })
+    }
+
+    /// The latest stored countersigned checkpoint with size at most `max_size`.
+    pub async fn latest_checkpoint(
+        &self,
+        device: &str,
+        max_size: Option<u64>,
+    ) -> Result<Option<(u64, String)>, GateError> {
+        self.slot(device)?;
+        let prefix = layout::checkpoints_prefix(device);
+        let mut best: Option<(u64, String)> = None;
+        let mut after: Option<String> = None;
+        loop {
+            let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
+            let Some(last) = keys.last().cloned() else { break };
+            for k in keys {
+                if let Some(size) = layout::record_seq(&k) {
+                    if max_size.is_none_or(|m| size <= m) {
+                        best = Some((size, k));
+                    }
+                }
+            }
+            after = Some(last);
+        }
+        let Some((size, key)) = best else { return Ok(None) };
+        let text = self.store.get(&key).await?.unwrap_or_default();
+        Ok(Some((size, String::from_utf8_lossy(&text).into_owned())))
+    }
+
+    /// Inclusion proof of `sequence` in the tree of `size` (default: the latest countersigned
+    /// checkpoint's size, else all stored records).
+    pub async fn inclusion_proof(
+        &self,
+        device: &str,
+        sequence: u64,
+        size: Option<u64>,
+    ) -> Result<InclusionProof, GateError> {
+        let size = match size {
+            Some(s) => Some(s),
+            None => self.latest_checkpoint(device, None).await?.map(|(s, _)| s),
+        };
+        let hashes = self.with_state(device, |v| v.record_hashes().to_vec()).await?;
+        let size = size.unwrap_or(hashes.len() as u64);
+        if size > hashes.len() as u64 || sequence >= size {
+            return Err(GateError::NotFound {
+                code: "no_such_record",
+                message: format!("sequence {sequence} is not in a tree of {size} of {} stored records", hashes.len()),
+            });
+        }
+        let leaves: Vec<_> = hashes[..size as usize].iter().map(|h| merkle::leaf_hash(h)).collect();
+        let proof = merkle::inclusion_proof(&leaves, sequence).map_err(|e| GateError::NotFound {
+            code: "no_such_record",
+            message: e.to_string(),
+        })?;
+        Ok(InclusionProof {
+            device_id: device.to_owned(),
+            sequence,
+            tree_size: size,
+            record_hash: hex::encode(hashes[sequence as usize]),
+            leaf_hash: hex::encode(leaves[sequence as usize]),
+            proof: proof.iter().map(hex::encode).collect(),
+            root: hex::encode(merkle::root(&leaves)),
+        })
+    }
+}

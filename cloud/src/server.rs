@@ -1,0 +1,130 @@
+//! Wiring: builds the store, registry, cloud key, outbox and gate from a [`Config`] and serves
+//! the API until shutdown.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use ed25519_dalek::SigningKey;
+
+use crate::api::{app, AppState};
+use crate::config::{Config, StoreConfig};
+use crate::flags::{sinks_from_config, Outbox};
+use crate::gate::Gate;
+use crate::metrics::Metrics;
+use crate::registry::Registry;
+use crate::store::{local::LocalStore, s3::S3Store, ObjectStore};
+
+/// Everything a running service holds.
+#[derive(Debug)]
+pub struct Service {
+    /// The router's state.
+    pub state: AppState,
+    /// The outbox, when any sink is configured.
+    pub outbox: Option<Arc<Outbox>>,
+}
+
+/// Opens the configured store.
+pub async fn open_store(config: &StoreConfig) -> anyhow::Result<Arc<dyn ObjectStore>> {
+    Ok(match config {
+        StoreConfig::Local { dir } => Arc::new(
+            LocalStore::open(dir).with_context(|| format!("opening local store {}", dir.display()))?,
+        ),
+        StoreConfig::S3(s3) => Arc::new(
+            S3Store::connect(s3)
+                .await
+                .with_context(|| format!("connecting to S3 bucket {}", s3.bucket))?,
+        ),
+    })
+}
+
+/// Loads the cloud's signing key, creating it (0600) on first start.
+pub fn load_or_create_key(path: &std::path::Path) -> anyhow::Result<SigningKey> {
+    if !path.exists() {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        let key = eds_shared::keys::generate();
+        eds_shared::keys::write_secret_key(path, &key)?;
+        tracing::info!(path = %path.display(), "created the cloud signing key");
+    }
+    Ok(eds_shared::keys::read_secret_key(path)?)
+}
+
+/// Builds the service from its configuration.
+pub async fn build(config: &Config) -> anyhow::Result<Service> {
+    let store = open_store(&config.store).await?;
+    let mut registry = Registry::from_devices(&config.devices).context("device registry in the config")?;
+    if let Some(key) = &config.registry_object {
+        let text = store
+            .get(key)
+            .await?
+            .with_context(|| format!("registry object {key:?} not found in the store"))?;
+        registry
+            .add_toml(&String::from_utf8_lossy(&text))
+            .with_context(|| format!("registry object {key:?}"))?;
+    }
+    if registry.is_empty() {
+        tracing::warn!("no device is registered: every submission will be refused");
+    }
+    let cloud_key = load_or_create_key(&config.cloud_key)?;
+    let metrics = Arc::new(Metrics::default());
+    let sinks = sinks_from_config(&config.flags).await;
+    let outbox = if sinks.is_empty() {
+        None
+    } else {
+        Some(Arc::new(Outbox::new(store.clone(), sinks)))
+    };
+    let gate = Arc::new(Gate::new(
+        store,
+        registry,
+        cloud_key,
+        config.cloud_name.clone(),
+        outbox.clone(),
+        metrics,
+    )
+    .with_max_blob_bytes(config.limits.max_blob_bytes));
+    Ok(Service {
+        state: AppState {
+            gate,
+            limits: config.limits,
+            started: Instant::now(),
+        },
+        outbox,
+    })
+}
+
+/// Serves until Ctrl-C or SIGTERM.
+pub async fn serve(config: Config) -> anyhow::Result<()> {
+    let service = build(&config).await?;
+    if let Some(outbox) = &service.outbox {
+        outbox
+            .clone()
+            .spawn(Duration::from_secs(config.flags.retry_interval_secs.max(1)));
+    }
+    let listener = tokio::net::TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding {}", config.listen))?;
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, store = service.state.gate.store().backend(), "eds-cloud listening");
+    println!("listening on http://{addr}");
+    axum::serve(listener, app(service.state))
+        .with_graceful_shutdown(shutdown())
+        .await?;
+    Ok(())
+}
+
+async fn shutdown() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
