@@ -64,7 +64,8 @@ impl IntoResponse for AppError {
         }
         let mut resp = (status, Json(body)).into_response();
         if status == StatusCode::SERVICE_UNAVAILABLE {
-            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         }
         resp
     }
@@ -79,10 +80,15 @@ pub fn app(state: AppState) -> Router {
     Router::new()
         .route(
             "/v1/devices/{device}/records",
-            post(submit_records).layer(DefaultBodyLimit::max(l.max_batch_bytes)).get(get_records),
+            post(submit_records)
+                .layer(DefaultBodyLimit::max(l.max_batch_bytes))
+                .get(get_records),
         )
         .route("/v1/devices/{device}/head", get(head))
-        .route("/v1/devices/{device}/checkpoints", post(post_checkpoint).layer(small))
+        .route(
+            "/v1/devices/{device}/checkpoints",
+            post(post_checkpoint).layer(small),
+        )
         .route("/v1/devices/{device}/checkpoint", get(get_checkpoint))
         .route("/v1/devices/{device}/proof", get(proof))
         .route("/v1/devices/{device}/bundle", get(bundle))
@@ -96,7 +102,10 @@ pub fn app(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .layer(small)
-        .layer(axum::middleware::from_fn_with_state(state.clone(), count_requests))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            count_requests,
+        ))
         .with_state(state)
 }
 
@@ -163,9 +172,14 @@ async fn post_checkpoint(
     Ok(Json(s.gate.countersign(&device, &body).await?).into_response())
 }
 
-async fn get_checkpoint(State(s): State<AppState>, Path(device): Path<String>) -> ApiResult<Response> {
+async fn get_checkpoint(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+) -> ApiResult<Response> {
     match s.gate.latest_checkpoint(&device, None).await? {
-        Some((_, text)) => Ok(([(header::CONTENT_TYPE, "text/plain; charset=utf-8")], text).into_response()),
+        Some((_, text)) => {
+            Ok(([(header::CONTENT_TYPE, "text/plain; charset=utf-8")], text).into_response())
+        }
         None => Err(GateError::NotFound {
             code: "no_checkpoint",
             message: format!("no countersigned checkpoint for {device:?} yet"),
@@ -202,7 +216,10 @@ async fn bundle(
     Ok((
         [
             (header::CONTENT_TYPE, "application/x-tar".to_string()),
-            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{device}-bundle.tar\"")),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{device}-bundle.tar\""),
+            ),
         ],
         tar,
     )

@@ -66,11 +66,15 @@ impl Gate {
         let Some(r) = self.store.get(&layout::blobref(hash)).await? else {
             return Err(blob_err(
                 "blob_not_referenced",
-                format!("no stored record references blob {}: push its record first", hex::encode(hash)),
+                format!(
+                    "no stored record references blob {}: push its record first",
+                    hex::encode(hash)
+                ),
             ));
         };
-        let r: BlobRef = serde_json::from_slice(&r)
-            .map_err(|e| GateError::Store(crate::store::StoreError::Backend(format!("blobref: {e}"))))?;
+        let r: BlobRef = serde_json::from_slice(&r).map_err(|e| {
+            GateError::Store(crate::store::StoreError::Backend(format!("blobref: {e}")))
+        })?;
         Ok(r.length)
     }
 
@@ -80,7 +84,9 @@ impl Gate {
         let mut after: Option<String> = None;
         loop {
             let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
-            let Some(last) = keys.last().cloned() else { break };
+            let Some(last) = keys.last().cloned() else {
+                break;
+            };
             for k in keys {
                 if let Some((o, l)) = layout::upload_chunk_range(&k) {
                     out.push((o, l, k));
@@ -103,7 +109,13 @@ impl Gate {
                 missing_bytes: 0,
             });
         }
-        let received = merge(self.chunks(hash).await?.iter().map(|(o, l, _)| (*o, o + l)).collect());
+        let received = merge(
+            self.chunks(hash)
+                .await?
+                .iter()
+                .map(|(o, l, _)| (*o, o + l))
+                .collect(),
+        );
         let have: u64 = received.iter().map(|[s, e]| e - s).sum();
         Ok(BlobStatus {
             hash: hex::encode(hash),
@@ -115,19 +127,30 @@ impl Gate {
     }
 
     /// Stores one chunk; completes the blob when every byte has arrived.
-    pub async fn put_chunk(&self, hash: &Hash, offset: u64, chunk: Bytes) -> Result<BlobStatus, GateError> {
+    pub async fn put_chunk(
+        &self,
+        hash: &Hash,
+        offset: u64,
+        chunk: Bytes,
+    ) -> Result<BlobStatus, GateError> {
         let length = self.blob_length(hash).await?;
         if length > self.max_blob_bytes {
             return Err(blob_err(
                 "blob_too_large",
-                format!("blob of {length} bytes is above this server's limit of {}", self.max_blob_bytes),
+                format!(
+                    "blob of {length} bytes is above this server's limit of {}",
+                    self.max_blob_bytes
+                ),
             ));
         }
         let len = chunk.len() as u64;
         if offset.checked_add(len).is_none_or(|end| end > length) || (len == 0 && length != 0) {
             return Err(blob_err(
                 "chunk_out_of_range",
-                format!("chunk [{offset}, {}) is outside the blob's {length} bytes", offset.saturating_add(len)),
+                format!(
+                    "chunk [{offset}, {}) is outside the blob's {length} bytes",
+                    offset.saturating_add(len)
+                ),
             ));
         }
         self.metrics.add("eds_blob_chunk_bytes_total", len);
@@ -139,7 +162,11 @@ impl Gate {
             return self.blob_status(hash).await;
         }
         self.store
-            .put_if_absent(&layout::upload_chunk(hash, offset, len), chunk, ObjectClass::State)
+            .put_if_absent(
+                &layout::upload_chunk(hash, offset, len),
+                chunk,
+                ObjectClass::State,
+            )
             .await?;
         let status = self.blob_status(hash).await?;
         if status.missing_bytes == 0 {
@@ -163,7 +190,12 @@ impl Gate {
         Ok(status)
     }
 
-    async fn finish_blob(&self, hash: &Hash, data: Bytes, chunk_keys: &[String]) -> Result<(), GateError> {
+    async fn finish_blob(
+        &self,
+        hash: &Hash,
+        data: Bytes,
+        chunk_keys: &[String],
+    ) -> Result<(), GateError> {
         let actual = eds_shared::sign::blob_hash(&data);
         if &actual != hash {
             for k in chunk_keys {
@@ -171,10 +203,16 @@ impl Gate {
             }
             return Err(blob_err(
                 "blob_hash_mismatch",
-                format!("the uploaded bytes hash to {}, not {}; upload discarded", hex::encode(actual), hex::encode(hash)),
+                format!(
+                    "the uploaded bytes hash to {}, not {}; upload discarded",
+                    hex::encode(actual),
+                    hex::encode(hash)
+                ),
             ));
         }
-        self.store.put_if_absent(&layout::blob(hash), data, ObjectClass::Evidence).await?;
+        self.store
+            .put_if_absent(&layout::blob(hash), data, ObjectClass::Evidence)
+            .await?;
         self.metrics.inc("eds_blobs_stored_total");
         for k in chunk_keys {
             self.store.delete_state(k).await?;
@@ -184,10 +222,13 @@ impl Gate {
 
     /// A stored blob's content.
     pub async fn blob_content(&self, hash: &Hash) -> Result<Bytes, GateError> {
-        self.store.get(&layout::blob(hash)).await?.ok_or_else(|| GateError::NotFound {
-            code: "no_such_blob",
-            message: format!("blob {} is not stored (yet)", hex::encode(hash)),
-        })
+        self.store
+            .get(&layout::blob(hash))
+            .await?
+            .ok_or_else(|| GateError::NotFound {
+                code: "no_such_blob",
+                message: format!("blob {} is not stored (yet)", hex::encode(hash)),
+            })
     }
 }
 
@@ -195,6 +236,9 @@ impl Gate {
 mod tests {
     #[test]
     fn ranges_merge() {
-        assert_eq!(super::merge(vec![(10, 20), (0, 10), (30, 40), (15, 25)]), vec![[0, 25], [30, 40]]);
+        assert_eq!(
+            super::merge(vec![(10, 20), (0, 10), (30, 40), (15, 25)]),
+            vec![[0, 25], [30, 40]]
+        );
     }
 }

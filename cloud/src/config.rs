@@ -213,7 +213,12 @@ fn default_mqtt_port() -> u16 {
     1883
 }
 fn default_client_id() -> String {
-    format!("eds-cloud-{}", std::process::id())
+    // Unique per process even where every replica runs as pid 1 (containers).
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("eds-cloud-{}-{nanos:08x}", std::process::id())
 }
 
 impl Config {
@@ -241,7 +246,16 @@ mod tests {
         assert!(c.flags.mqtt.is_none());
         let e = Config::parse("lisen = \"x\"\n").unwrap_err().to_string();
         assert!(e.contains("lisen"), "{e}");
-        let c = Config::parse("[store]\nkind = \"s3\"\nbucket = \"b\"\nendpoint = \"http://127.0.0.1:5000\"\n").unwrap();
-        assert!(matches!(c.store, StoreConfig::S3(S3Config { retention_days: 3650, .. })));
+        let c = Config::parse(
+            "[store]\nkind = \"s3\"\nbucket = \"b\"\nendpoint = \"http://127.0.0.1:5000\"\n",
+        )
+        .unwrap();
+        assert!(matches!(
+            c.store,
+            StoreConfig::S3(S3Config {
+                retention_days: 3650,
+                ..
+            })
+        ));
     }
 }

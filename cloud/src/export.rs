@@ -15,7 +15,12 @@ const PARALLEL_GETS: usize = 32;
 
 impl Gate {
     /// Stored records `from..=to` (clamped to the head), encoded.
-    pub async fn records(&self, device: &str, from: u64, to: Option<u64>) -> Result<Vec<Bytes>, GateError> {
+    pub async fn records(
+        &self,
+        device: &str,
+        from: u64,
+        to: Option<u64>,
+    ) -> Result<Vec<Bytes>, GateError> {
         let n = self.with_state(device, |v| v.next_sequence()).await?;
         let end = to.map_or(n, |t| t.saturating_add(1).min(n));
         if from >= end {
@@ -39,7 +44,12 @@ impl Gate {
     }
 
     /// Stored records as a record stream (`EDSRECS1` framing).
-    pub async fn records_stream(&self, device: &str, from: u64, to: Option<u64>) -> Result<Vec<u8>, GateError> {
+    pub async fn records_stream(
+        &self,
+        device: &str,
+        from: u64,
+        to: Option<u64>,
+    ) -> Result<Vec<u8>, GateError> {
         let mut out = Vec::new();
         stream::write_header(&mut out);
         for r in self.records(device, from, to).await? {
@@ -59,8 +69,12 @@ impl Gate {
                 message: format!("no records stored for {device:?}"),
             });
         }
-        let keys = self.with_state(device, |v| v.signing_keys().to_vec()).await?;
-        let checkpoint = self.latest_checkpoint(device, Some(records.len() as u64)).await?;
+        let keys = self
+            .with_state(device, |v| v.signing_keys().to_vec())
+            .await?;
+        let checkpoint = self
+            .latest_checkpoint(device, Some(records.len() as u64))
+            .await?;
         let mut blob_hashes = Vec::new();
         for r in &records {
             if let Ok((rec, _)) = Record::decode(r) {
@@ -79,10 +93,14 @@ impl Gate {
             .try_collect()
             .await?;
         tokio::task::block_in_place(|| {
-            let io = |e: std::io::Error| GateError::Store(crate::store::StoreError::Backend(format!("bundle: {e}")));
+            let io = |e: std::io::Error| {
+                GateError::Store(crate::store::StoreError::Backend(format!("bundle: {e}")))
+            };
             let tmp = tempfile::tempdir().map_err(io)?;
             let dir = tmp.path().join("bundle");
-            let bundle_err = |e: eds_shared::bundle::BundleError| GateError::Store(crate::store::StoreError::Backend(e.to_string()));
+            let bundle_err = |e: eds_shared::bundle::BundleError| {
+                GateError::Store(crate::store::StoreError::Backend(e.to_string()))
+            };
             let mut w = BundleWriter::create(&dir).map_err(bundle_err)?;
             for r in &records {
                 w.add_record(r).map_err(bundle_err)?;

@@ -47,7 +47,7 @@ pub enum GateError {
     },
     /// A record failed verification.
     #[error("{0} (record numbers count from 0 within the batch)")]
-    Rejected(ChainError),
+    Rejected(Box<ChainError>),
     /// A different record is already stored for this sequence; both are kept as evidence.
     #[error("equivocation at sequence {sequence}: stored {}, received {}", hex::encode(.stored), hex::encode(.received))]
     Equivocation {
@@ -93,7 +93,7 @@ pub enum GateError {
         /// Device.
         device: String,
         /// First failure.
-        error: ChainError,
+        error: Box<ChainError>,
     },
 }
 
@@ -253,22 +253,25 @@ impl Gate {
         let mut after: Option<String> = None;
         loop {
             let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
-            let Some(last) = keys.last().cloned() else { break };
+            let Some(last) = keys.last().cloned() else {
+                break;
+            };
             for key in &keys {
-                let bytes = self.store.get(key).await?.ok_or_else(|| {
-                    StoreError::Backend(format!("{key} listed but not readable"))
-                })?;
+                let bytes =
+                    self.store.get(key).await?.ok_or_else(|| {
+                        StoreError::Backend(format!("{key} listed but not readable"))
+                    })?;
                 v.push(&bytes, &NoBlobs)
                     .map_err(|error| GateError::StoredChainInvalid {
                         device: device.to_owned(),
-                        error,
+                        error: Box::new(error),
                     })?;
             }
             after = Some(last);
         }
         v.flush().map_err(|error| GateError::StoredChainInvalid {
             device: device.to_owned(),
-            error,
+            error: Box::new(error),
         })?;
         for k in self.registry.revoked(device) {
             v.revoke_key(&k);
@@ -306,10 +309,15 @@ impl Gate {
         let result = self.submit_locked(device, body, &mut guard).await;
         match &result {
             Ok(o) => {
-                self.metrics.add("eds_records_stored_total", o.stored as u64);
-                self.metrics.add("eds_records_duplicate_total", o.duplicates as u64);
+                self.metrics
+                    .add("eds_records_stored_total", o.stored as u64);
+                self.metrics
+                    .add("eds_records_duplicate_total", o.duplicates as u64);
             }
-            Err(e) => self.metrics.inc(&format!("eds_records_rejected_total{{code=\"{}\"}}", e.code())),
+            Err(e) => self.metrics.inc(&format!(
+                "eds_records_rejected_total{{code=\"{}\"}}",
+                e.code()
+            )),
         }
         result
     }
@@ -328,7 +336,10 @@ impl Gate {
         let mut pushed_at: Vec<usize> = Vec::new(); // batch index of each record pushed
         let to_batch = |e: ChainError, pushed_at: &[usize]| {
             let mut e = e;
-            e.index = pushed_at.get(e.index - base).copied().unwrap_or(e.index - base);
+            e.index = pushed_at
+                .get(e.index - base)
+                .copied()
+                .unwrap_or(e.index - base);
             e
         };
         let mut plan: Vec<(u64, Hash, bool, Record)> = Vec::with_capacity(frames.len());
@@ -340,14 +351,14 @@ impl Gate {
             })?;
             let seq = record.body.sequence;
             if record.body.device_id.as_str() != device {
-                return Err(GateError::Rejected(ChainError {
+                return Err(GateError::Rejected(Box::new(ChainError {
                     index,
                     sequence: Some(seq),
                     failure: Failure::DeviceMismatch {
                         expected: device.to_owned(),
                         found: record.body.device_id.to_string(),
                     },
-                }));
+                })));
             }
             let hash = record_hash(bytes);
             if seq < next.next_sequence() && next.record_hashes()[seq as usize] == hash {
@@ -359,13 +370,15 @@ impl Gate {
                 Ok(()) => plan.push((seq, hash, true, record)),
                 Err(e) if e.failure.code() == "equivocation" => {
                     let stored = next.record_hashes()[seq as usize];
-                    return Err(self.equivocation(device, index, seq, stored, hash, bytes).await);
+                    return Err(self
+                        .equivocation(device, index, seq, stored, hash, bytes)
+                        .await);
                 }
-                Err(e) => return Err(GateError::Rejected(to_batch(e, &pushed_at))),
+                Err(e) => return Err(GateError::Rejected(Box::new(to_batch(e, &pushed_at)))),
             }
         }
         next.flush()
-            .map_err(|e| GateError::Rejected(to_batch(e, &pushed_at)))?;
+            .map_err(|e| GateError::Rejected(Box::new(to_batch(e, &pushed_at))))?;
 
         // 2. Write. Records first (create-if-absent), then their side effects.
         let mut results = Vec::with_capacity(plan.len());
@@ -386,7 +399,14 @@ impl Gate {
                         let other = self.store.get(&key).await?.unwrap_or_default();
                         if record_hash(&other) != *hash {
                             let e = self
-                                .equivocation(device, index, *seq, record_hash(&other), *hash, bytes)
+                                .equivocation(
+                                    device,
+                                    index,
+                                    *seq,
+                                    record_hash(&other),
+                                    *hash,
+                                    bytes,
+                                )
                                 .await;
                             return Err(e);
                         }
@@ -424,7 +444,12 @@ impl Gate {
     /// Idempotent follow-ups of a stored record: blob references (which authorise uploads) and,
     /// for flags, the outbox entry. Re-run for duplicates so a crash between the record write
     /// and these never loses them.
-    async fn side_effects(&self, device: &str, record: &Record, hash: &Hash) -> Result<(), GateError> {
+    async fn side_effects(
+        &self,
+        device: &str,
+        record: &Record,
+        hash: &Hash,
+    ) -> Result<(), GateError> {
         for b in &record.body.blobs {
             let reference = serde_json::json!({
                 "device_id": device,
@@ -443,7 +468,9 @@ impl Gate {
         }
         if record.body.kind == RecordKind::Flag {
             if let Some(outbox) = &self.outbox {
-                outbox.enqueue(&FlagEvent::from_record(record, hash)).await?;
+                outbox
+                    .enqueue(&FlagEvent::from_record(record, hash))
+                    .await?;
             }
         }
         Ok(())
@@ -505,11 +532,11 @@ fn parse_frames(body: &[u8]) -> Result<Vec<&[u8]>, GateError> {
         out.push(f.map_err(|e| malformed(out.len(), e))?.bytes);
     }
     if out.is_empty() {
-        return Err(GateError::Rejected(ChainError {
+        return Err(GateError::Rejected(Box::new(ChainError {
             index: 0,
             sequence: None,
             failure: Failure::Empty,
-        }));
+        })));
     }
     Ok(out)
 }

@@ -24,15 +24,36 @@ impl std::fmt::Debug for Metrics {
 
 /// Help texts of the counters, by base name.
 const HELP: &[(&str, &str)] = &[
-    ("eds_http_requests_total", "HTTP requests by route and status"),
+    (
+        "eds_http_requests_total",
+        "HTTP requests by route and status",
+    ),
     ("eds_records_stored_total", "records verified and written"),
-    ("eds_records_duplicate_total", "records re-sent identically and acknowledged as stored"),
-    ("eds_records_rejected_total", "batches refused, by reason code"),
-    ("eds_equivocations_total", "different records received for a stored sequence"),
+    (
+        "eds_records_duplicate_total",
+        "records re-sent identically and acknowledged as stored",
+    ),
+    (
+        "eds_records_rejected_total",
+        "batches refused, by reason code",
+    ),
+    (
+        "eds_equivocations_total",
+        "different records received for a stored sequence",
+    ),
     ("eds_blobs_stored_total", "blobs verified and written"),
-    ("eds_blob_chunk_bytes_total", "bytes of blob chunks received"),
-    ("eds_checkpoints_countersigned_total", "device checkpoints verified and countersigned"),
-    ("eds_device_state_loads_total", "device chain states rebuilt from the store"),
+    (
+        "eds_blob_chunk_bytes_total",
+        "bytes of blob chunks received",
+    ),
+    (
+        "eds_checkpoints_countersigned_total",
+        "device checkpoints verified and countersigned",
+    ),
+    (
+        "eds_device_state_loads_total",
+        "device chain states rebuilt from the store",
+    ),
 ];
 
 impl Metrics {
@@ -59,10 +80,11 @@ impl Metrics {
 
     /// Registers a gauge read at render time.
     pub fn gauge(&self, name: &str, help: &str, read: impl Fn() -> f64 + Send + Sync + 'static) {
-        self.gauges
-            .lock()
-            .expect("metrics lock")
-            .push((name.to_owned(), help.to_owned(), Box::new(read)));
+        self.gauges.lock().expect("metrics lock").push((
+            name.to_owned(),
+            help.to_owned(),
+            Box::new(read),
+        ));
     }
 
     /// The text exposition format.
@@ -84,7 +106,10 @@ impl Metrics {
             out.push_str(&format!("{series} {value}\n"));
         }
         for (name, help, read) in self.gauges.lock().expect("metrics lock").iter() {
-            out.push_str(&format!("# HELP {name} {help}\n# TYPE {name} gauge\n{name} {}\n", read()));
+            out.push_str(&format!(
+                "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {}\n",
+                read()
+            ));
         }
         out
     }

@@ -59,7 +59,9 @@ impl Gate {
     pub async fn countersign(&self, device: &str, signed: &str) -> Result<Receipt, GateError> {
         let origin = device_origin(device);
         let (keys, hashes) = self
-            .with_state(device, |v| (v.signing_keys().to_vec(), v.record_hashes().to_vec()))
+            .with_state(device, |v| {
+                (v.signing_keys().to_vec(), v.record_hashes().to_vec())
+            })
             .await?;
         let verifiers: Vec<NoteVerifier> = keys
             .into_iter()
@@ -72,24 +74,39 @@ impl Gate {
             )
         })?;
         if cp.origin() != origin {
-            return Err(cp_err("checkpoint_invalid", format!("origin {:?} is not {origin:?}", cp.origin())));
+            return Err(cp_err(
+                "checkpoint_invalid",
+                format!("origin {:?} is not {origin:?}", cp.origin()),
+            ));
         }
         let n = hashes.len() as u64;
         if cp.size() > n {
             return Err(cp_err(
                 "records_missing",
-                format!("checkpoint covers {} records, {n} are stored: push the records first", cp.size()),
+                format!(
+                    "checkpoint covers {} records, {n} are stored: push the records first",
+                    cp.size()
+                ),
             ));
         }
         if cp.size() == 0 {
-            return Err(cp_err("checkpoint_mismatch", "checkpoint of an empty tree".into()));
+            return Err(cp_err(
+                "checkpoint_mismatch",
+                "checkpoint of an empty tree".into(),
+            ));
         }
-        let leaves: Vec<_> = hashes[..cp.size() as usize].iter().map(|h| merkle::leaf_hash(h)).collect();
+        let leaves: Vec<_> = hashes[..cp.size() as usize]
+            .iter()
+            .map(|h| merkle::leaf_hash(h))
+            .collect();
         let root = merkle::root(&leaves);
         if &root != cp.root_hash() {
             return Err(cp_err(
                 "checkpoint_mismatch",
-                format!("checkpoint root for size {} differs from the stored chain's", cp.size()),
+                format!(
+                    "checkpoint root for size {} differs from the stored chain's",
+                    cp.size()
+                ),
             ));
         }
         let cosigned = add_signature(signed, &self.cloud_name, &self.cloud_key)
@@ -99,7 +116,11 @@ impl Gate {
             .put_if_absent(&key, Bytes::from(cosigned.clone()), ObjectClass::Evidence)
             .await?;
         // If another replica stored it first, serve the stored text.
-        let stored = self.store.get(&key).await?.map(|b| String::from_utf8_lossy(&b).into_owned());
+        let stored = self
+            .store
+            .get(&key)
+            .await?
+            .map(|b| String::from_utf8_lossy(&b).into_owned());
         self.metrics.inc("eds_checkpoints_countersigned_total");
         Ok(Receipt {
             device_id: device.to_owned(),
@@ -123,7 +144,9 @@ impl Gate {
         let mut after: Option<String> = None;
         loop {
             let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
-            let Some(last) = keys.last().cloned() else { break };
+            let Some(last) = keys.last().cloned() else {
+                break;
+            };
             for k in keys {
                 if let Some(size) = layout::record_seq(&k) {
                     if max_size.is_none_or(|m| size <= m) {
@@ -133,7 +156,9 @@ impl Gate {
             }
             after = Some(last);
         }
-        let Some((size, key)) = best else { return Ok(None) };
+        let Some((size, key)) = best else {
+            return Ok(None);
+        };
         let text = self.store.get(&key).await?.unwrap_or_default();
         Ok(Some((size, String::from_utf8_lossy(&text).into_owned())))
     }
@@ -150,19 +175,28 @@ impl Gate {
             Some(s) => Some(s),
             None => self.latest_checkpoint(device, None).await?.map(|(s, _)| s),
         };
-        let hashes = self.with_state(device, |v| v.record_hashes().to_vec()).await?;
+        let hashes = self
+            .with_state(device, |v| v.record_hashes().to_vec())
+            .await?;
         let size = size.unwrap_or(hashes.len() as u64);
         if size > hashes.len() as u64 || sequence >= size {
             return Err(GateError::NotFound {
                 code: "no_such_record",
-                message: format!("sequence {sequence} is not in a tree of {size} of {} stored records", hashes.len()),
+                message: format!(
+                    "sequence {sequence} is not in a tree of {size} of {} stored records",
+                    hashes.len()
+                ),
             });
         }
-        let leaves: Vec<_> = hashes[..size as usize].iter().map(|h| merkle::leaf_hash(h)).collect();
-        let proof = merkle::inclusion_proof(&leaves, sequence).map_err(|e| GateError::NotFound {
-            code: "no_such_record",
-            message: e.to_string(),
-        })?;
+        let leaves: Vec<_> = hashes[..size as usize]
+            .iter()
+            .map(|h| merkle::leaf_hash(h))
+            .collect();
+        let proof =
+            merkle::inclusion_proof(&leaves, sequence).map_err(|e| GateError::NotFound {
+                code: "no_such_record",
+                message: e.to_string(),
+            })?;
         Ok(InclusionProof {
             device_id: device.to_owned(),
             sequence,

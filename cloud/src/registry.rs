@@ -52,7 +52,8 @@ impl Registry {
 
     /// Adds the devices of a registry object (TOML with `[[devices]]`).
     pub fn add_toml(&mut self, text: &str) -> Result<(), RegistryError> {
-        let f: RegistryFile = toml::from_str(text).map_err(|e| RegistryError::Parse(e.to_string()))?;
+        let f: RegistryFile =
+            toml::from_str(text).map_err(|e| RegistryError::Parse(e.to_string()))?;
         self.add(&f.devices)
     }
 
@@ -69,7 +70,11 @@ impl Registry {
                 let status = match k.status.as_str() {
                     "active" => KeyStatus::Active,
                     "revoked" => KeyStatus::Revoked,
-                    other => return Err(bad(format!("key status {other:?} is not active or revoked"))),
+                    other => {
+                        return Err(bad(format!(
+                            "key status {other:?} is not active or revoked"
+                        )))
+                    }
                 };
                 entry.retain(|(existing, _)| *existing != key);
                 entry.push((key, status));

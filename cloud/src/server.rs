@@ -28,7 +28,8 @@ pub struct Service {
 pub async fn open_store(config: &StoreConfig) -> anyhow::Result<Arc<dyn ObjectStore>> {
     Ok(match config {
         StoreConfig::Local { dir } => Arc::new(
-            LocalStore::open(dir).with_context(|| format!("opening local store {}", dir.display()))?,
+            LocalStore::open(dir)
+                .with_context(|| format!("opening local store {}", dir.display()))?,
         ),
         StoreConfig::S3(s3) => Arc::new(
             S3Store::connect(s3)
@@ -54,7 +55,8 @@ pub fn load_or_create_key(path: &std::path::Path) -> anyhow::Result<SigningKey> 
 /// Builds the service from its configuration.
 pub async fn build(config: &Config) -> anyhow::Result<Service> {
     let store = open_store(&config.store).await?;
-    let mut registry = Registry::from_devices(&config.devices).context("device registry in the config")?;
+    let mut registry =
+        Registry::from_devices(&config.devices).context("device registry in the config")?;
     if let Some(key) = &config.registry_object {
         let text = store
             .get(key)
@@ -75,15 +77,17 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
     } else {
         Some(Arc::new(Outbox::new(store.clone(), sinks)))
     };
-    let gate = Arc::new(Gate::new(
-        store,
-        registry,
-        cloud_key,
-        config.cloud_name.clone(),
-        outbox.clone(),
-        metrics,
-    )
-    .with_max_blob_bytes(config.limits.max_blob_bytes));
+    let gate = Arc::new(
+        Gate::new(
+            store,
+            registry,
+            cloud_key,
+            config.cloud_name.clone(),
+            outbox.clone(),
+            metrics,
+        )
+        .with_max_blob_bytes(config.limits.max_blob_bytes),
+    );
     Ok(Service {
         state: AppState {
             gate,
@@ -120,7 +124,8 @@ async fn shutdown() {
     };
     #[cfg(unix)]
     let term = async {
-        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        {
             s.recv().await;
         }
     };

@@ -13,16 +13,32 @@ use support::*;
 use tower::ServiceExt;
 
 async fn call(app: &axum::Router, method: &str, uri: &str, body: Vec<u8>) -> (StatusCode, Vec<u8>) {
-    let req = Request::builder().method(method).uri(uri).body(Body::from(body)).unwrap();
+    let req = Request::builder()
+        .method(method)
+        .uri(uri)
+        .body(Body::from(body))
+        .unwrap();
     let resp = app.clone().oneshot(req).await.unwrap();
     let status = resp.status();
-    let bytes = resp.into_body().collect().await.unwrap().to_bytes().to_vec();
+    let bytes = resp
+        .into_body()
+        .collect()
+        .await
+        .unwrap()
+        .to_bytes()
+        .to_vec();
     (status, bytes)
 }
 
-async fn json(app: &axum::Router, method: &str, uri: &str, body: Vec<u8>) -> (StatusCode, serde_json::Value) {
+async fn json(
+    app: &axum::Router,
+    method: &str,
+    uri: &str,
+    body: Vec<u8>,
+) -> (StatusCode, serde_json::Value) {
     let (s, b) = call(app, method, uri, body).await;
-    let v = serde_json::from_slice(&b).unwrap_or_else(|_| serde_json::json!({"raw": String::from_utf8_lossy(&b)}));
+    let v = serde_json::from_slice(&b)
+        .unwrap_or_else(|_| serde_json::json!({"raw": String::from_utf8_lossy(&b)}));
     (s, v)
 }
 
@@ -33,7 +49,11 @@ fn err_code(v: &serde_json::Value) -> &str {
 fn five_records() -> Device {
     let mut d = Device::new("robot-7", 7);
     d.append(RecordKind::MissionStart, &[], b"");
-    d.append(RecordKind::Report, &[b"{\"compliant_pct\":99}", &vec![0xabu8; 150_000]], b"");
+    d.append(
+        RecordKind::Report,
+        &[b"{\"compliant_pct\":99}", &vec![0xabu8; 150_000]],
+        b"",
+    );
     d.append(RecordKind::Sweep, &[], b"");
     d.flag(31.5);
     d.append(RecordKind::MissionEnd, &[], b"");
@@ -49,7 +69,13 @@ async fn upload_blobs(app: &axum::Router, d: &Device, chunk: usize) -> u64 {
         let mut off = 0;
         while off < b.len() {
             let end = (off + chunk).min(b.len());
-            let (s, v) = json(app, "PUT", &format!("/v1/blobs/{h}/chunks/{off}"), b[off..end].to_vec()).await;
+            let (s, v) = json(
+                app,
+                "PUT",
+                &format!("/v1/blobs/{h}/chunks/{off}"),
+                b[off..end].to_vec(),
+            )
+            .await;
             assert_eq!(s, StatusCode::OK, "{v}");
             sent += (end - off) as u64;
             off = end;
@@ -75,7 +101,10 @@ async fn happy_path_duplicates_blobs_receipt_bundle_and_restart() {
     assert_eq!(v["stored"], 3);
     let (s, v) = json(&app, "POST", "/v1/devices/robot-7/records", batch(&d, 1..5)).await;
     assert_eq!(s, StatusCode::OK, "{v}");
-    assert_eq!((v["stored"].as_u64(), v["duplicates"].as_u64()), (Some(2), Some(2)));
+    assert_eq!(
+        (v["stored"].as_u64(), v["duplicates"].as_u64()),
+        (Some(2), Some(2))
+    );
     assert_eq!(v["results"][0]["status"], "duplicate");
     assert_eq!(v["head"]["sequence"], 4);
     assert_eq!(v["head"]["record_hash"], hex::encode(d.records[4].hash));
@@ -85,7 +114,13 @@ async fn happy_path_duplicates_blobs_receipt_bundle_and_restart() {
     assert_eq!(sent, d.blobs.iter().map(|b| b.len() as u64).sum::<u64>());
 
     // Receipt: the device checkpoint, countersigned by the cloud.
-    let (s, v) = json(&app, "POST", "/v1/devices/robot-7/checkpoints", d.checkpoint(5).into_bytes()).await;
+    let (s, v) = json(
+        &app,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["size"], 5);
     let receipt = v["checkpoint"].as_str().unwrap();
@@ -97,15 +132,23 @@ async fn happy_path_duplicates_blobs_receipt_bundle_and_restart() {
     // Inclusion proof verifies against the checkpoint root.
     let (s, p) = json(&app, "GET", "/v1/devices/robot-7/proof?sequence=3", vec![]).await;
     assert_eq!(s, StatusCode::OK, "{p}");
-    let h = |x: &serde_json::Value| -> [u8; 32] { hex::decode(x.as_str().unwrap()).unwrap().try_into().unwrap() };
+    let h = |x: &serde_json::Value| -> [u8; 32] {
+        hex::decode(x.as_str().unwrap())
+            .unwrap()
+            .try_into()
+            .unwrap()
+    };
     let proof: Vec<[u8; 32]> = p["proof"].as_array().unwrap().iter().map(h).collect();
-    eds_shared::merkle::verify_inclusion(3, 5, &h(&p["leaf_hash"]), &proof, &h(&p["root"])).unwrap();
+    eds_shared::merkle::verify_inclusion(3, 5, &h(&p["leaf_hash"]), &proof, &h(&p["root"]))
+        .unwrap();
 
     // Bundle export → eds-verify's library says valid with the device key.
     let (s, tar) = call(&app, "GET", "/v1/devices/robot-7/bundle", vec![]).await;
     assert_eq!(s, StatusCode::OK);
     let out = tempfile::tempdir().unwrap();
-    tar::Archive::new(tar.as_slice()).unpack(out.path()).unwrap();
+    tar::Archive::new(tar.as_slice())
+        .unpack(out.path())
+        .unwrap();
     let mut trust = TrustedKeys::new();
     trust.insert(d.key.verifying_key(), KeyStatus::Active);
     let report = eds_shared::bundle::verify_bundle(&out.path().join("bundle"), &trust).unwrap();
@@ -130,7 +173,14 @@ async fn rejections_have_stable_codes_and_write_nothing() {
     let other = Device::new("robot-8", 8);
     let mut revoked = Device::new("robot-9", 9);
     revoked.append(RecordKind::Note, &[], b"");
-    let gate = local_gate(dir.path(), &[d.registry_entry("active"), other.registry_entry("active"), revoked.registry_entry("revoked")]);
+    let gate = local_gate(
+        dir.path(),
+        &[
+            d.registry_entry("active"),
+            other.registry_entry("active"),
+            revoked.registry_entry("revoked"),
+        ],
+    );
     let store = gate.store().clone();
     let app = router(gate);
     let post = |dev: &str| format!("/v1/devices/{dev}/records");
@@ -145,7 +195,10 @@ async fn rejections_have_stable_codes_and_write_nothing() {
     let (s, v) = json(&app, "POST", &post("robot-7"), b"not a stream".to_vec()).await;
     assert_eq!((s, err_code(&v)), (StatusCode::BAD_REQUEST, "malformed"));
     let (s, v) = json(&app, "POST", &post("robot-7"), stream_of([])).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "empty_chain"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "empty_chain")
+    );
 
     // A bad signature in the middle of a batch: the whole batch is refused.
     let mut bad = d.records[2].bytes.clone();
@@ -153,53 +206,121 @@ async fn rejections_have_stable_codes_and_write_nothing() {
     bad[n - 1] ^= 1;
     let body = stream_of([d.records[0].bytes.as_slice(), &d.records[1].bytes, &bad]);
     let (s, v) = json(&app, "POST", &post("robot-7"), body).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "bad_signature"));
-    assert_eq!((v["error"]["index"].as_u64(), v["error"]["sequence"].as_u64()), (Some(2), Some(2)));
-    assert!(store.list("records/", None, 10).await.unwrap().is_empty(), "nothing written");
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "bad_signature")
+    );
+    assert_eq!(
+        (
+            v["error"]["index"].as_u64(),
+            v["error"]["sequence"].as_u64()
+        ),
+        (Some(2), Some(2))
+    );
+    assert!(
+        store.list("records/", None, 10).await.unwrap().is_empty(),
+        "nothing written"
+    );
 
     let (s, v) = json(&app, "POST", &post("robot-7"), batch(&d, 1..2)).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "wrong_genesis"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "wrong_genesis")
+    );
     let (s, v) = json(&app, "POST", &post("robot-8"), batch(&d, 0..1)).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "device_mismatch"), "{v}");
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "device_mismatch"),
+        "{v}"
+    );
     let mut forged = Device::new("robot-7", 66);
     forged.append(RecordKind::Note, &[], b"");
     let (s, v) = json(&app, "POST", &post("robot-7"), batch(&forged, 0..1)).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "unknown_key"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "unknown_key")
+    );
     let (s, v) = json(&app, "POST", &post("robot-9"), batch(&revoked, 0..1)).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "revoked_key"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "revoked_key")
+    );
 
     // Store 0..3, then a gap, a timestamp regression, an equivocation.
     let (s, _) = json(&app, "POST", &post("robot-7"), batch(&d, 0..3)).await;
     assert_eq!(s, StatusCode::OK);
     let (s, v) = json(&app, "POST", &post("robot-7"), batch(&d, 4..5)).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "sequence_gap"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "sequence_gap")
+    );
     let mut late = d.next_body(RecordKind::Note, &[], b"");
     late.sequence = 3;
     late.prev_hash = d.records[2].hash;
     late.timestamp_ms = 1;
     let late = eds_shared::sign::sign_record(late, &d.key).unwrap();
-    let (s, v) = json(&app, "POST", &post("robot-7"), stream_of([late.bytes.as_slice()])).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "timestamp_regression"));
+    let (s, v) = json(
+        &app,
+        "POST",
+        &post("robot-7"),
+        stream_of([late.bytes.as_slice()]),
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "timestamp_regression")
+    );
 
     let mut fork = d.records[1].record.body.clone();
     fork.sensor_serial = "SN-OTHER".into();
     let fork = eds_shared::sign::sign_record(fork, &d.key).unwrap();
-    let (s, v) = json(&app, "POST", &post("robot-7"), stream_of([fork.bytes.as_slice()])).await;
+    let (s, v) = json(
+        &app,
+        "POST",
+        &post("robot-7"),
+        stream_of([fork.bytes.as_slice()]),
+    )
+    .await;
     assert_eq!((s, err_code(&v)), (StatusCode::CONFLICT, "equivocation"));
     assert_eq!(v["error"]["sequence"], 1);
-    let evidence = store.list("equivocations/robot-7/", None, 10).await.unwrap();
+    let evidence = store
+        .list("equivocations/robot-7/", None, 10)
+        .await
+        .unwrap();
     assert_eq!(evidence.len(), 1, "the refused record is kept as evidence");
-    assert_eq!(store.get(&evidence[0]).await.unwrap().unwrap().as_ref(), fork.bytes.as_slice());
-    assert_eq!(store.get("records/robot-7/00000000000000000001").await.unwrap().unwrap().as_ref(), d.records[1].bytes.as_slice());
+    assert_eq!(
+        store.get(&evidence[0]).await.unwrap().unwrap().as_ref(),
+        fork.bytes.as_slice()
+    );
+    assert_eq!(
+        store
+            .get("records/robot-7/00000000000000000001")
+            .await
+            .unwrap()
+            .unwrap()
+            .as_ref(),
+        d.records[1].bytes.as_slice()
+    );
     let (_, m) = call(&app, "GET", "/metrics", vec![]).await;
-    assert!(String::from_utf8(m).unwrap().contains("eds_equivocations_total 1"));
+    assert!(String::from_utf8(m)
+        .unwrap()
+        .contains("eds_equivocations_total 1"));
 
     // A forged equivocation (bad signature) is just a bad signature, not evidence.
     let mut forged_fork = fork.bytes.clone();
     let n = forged_fork.len();
     forged_fork[n - 3] ^= 1;
-    let (s, v) = json(&app, "POST", &post("robot-7"), stream_of([forged_fork.as_slice()])).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "bad_signature"));
+    let (s, v) = json(
+        &app,
+        "POST",
+        &post("robot-7"),
+        stream_of([forged_fork.as_slice()]),
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "bad_signature")
+    );
 
     // Head unchanged by every rejection.
     let (_, v) = json(&app, "GET", "/v1/devices/robot-7/head", vec![]).await;
@@ -209,36 +330,90 @@ async fn rejections_have_stable_codes_and_write_nothing() {
     let big = vec![0u8; (1 << 20) + 10];
     let (s, _) = call(&app, "POST", &post("robot-7"), big).await;
     assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
-    let (s, _) = call(&app, "POST", "/v1/devices/robot-7/checkpoints", vec![b'a'; 70_000]).await;
+    let (s, _) = call(
+        &app,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        vec![b'a'; 70_000],
+    )
+    .await;
     assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
 
     // Blobs: unreferenced, out of range, wrong content, bad hash.
     let stray = hex::encode([7u8; 32]);
-    let (s, v) = json(&app, "PUT", &format!("/v1/blobs/{stray}/chunks/0"), b"x".to_vec()).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::CONFLICT, "blob_not_referenced"));
+    let (s, v) = json(
+        &app,
+        "PUT",
+        &format!("/v1/blobs/{stray}/chunks/0"),
+        b"x".to_vec(),
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::CONFLICT, "blob_not_referenced")
+    );
     let (s, v) = json(&app, "GET", "/v1/blobs/zz", vec![]).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "invalid_hash"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "invalid_hash")
+    );
     let h = hex::encode(eds_shared::sign::blob_hash(&d.blobs[0]));
-    let (s, v) = json(&app, "PUT", &format!("/v1/blobs/{h}/chunks/5"), vec![0u8; 100]).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "chunk_out_of_range"));
+    let (s, v) = json(
+        &app,
+        "PUT",
+        &format!("/v1/blobs/{h}/chunks/5"),
+        vec![0u8; 100],
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "chunk_out_of_range")
+    );
     let wrong = vec![b'?'; d.blobs[0].len()];
     let (s, v) = json(&app, "PUT", &format!("/v1/blobs/{h}/chunks/0"), wrong).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "blob_hash_mismatch"));
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "blob_hash_mismatch")
+    );
     let (s, v) = json(&app, "GET", &format!("/v1/blobs/{h}/content"), vec![]).await;
     assert_eq!((s, err_code(&v)), (StatusCode::NOT_FOUND, "no_such_blob"));
     let (s, v) = json(&app, "GET", &format!("/v1/blobs/{h}"), vec![]).await;
     assert_eq!((s, v["complete"].as_bool()), (StatusCode::OK, Some(false)));
 
     // Checkpoints: ahead of the stored records, wrong root, wrong signer.
-    let (s, v) = json(&app, "POST", "/v1/devices/robot-7/checkpoints", d.checkpoint(5).into_bytes()).await;
+    let (s, v) = json(
+        &app,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
     assert_eq!((s, err_code(&v)), (StatusCode::CONFLICT, "records_missing"));
     let mut alt = five_records();
     alt.records.truncate(2);
     alt.append(RecordKind::Note, &[], b"another history");
-    let (s, v) = json(&app, "POST", "/v1/devices/robot-7/checkpoints", alt.checkpoint(3).into_bytes()).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "checkpoint_mismatch"));
-    let (s, v) = json(&app, "POST", "/v1/devices/robot-7/checkpoints", forged.checkpoint(1).into_bytes()).await;
-    assert_eq!((s, err_code(&v)), (StatusCode::UNPROCESSABLE_ENTITY, "checkpoint_invalid"));
+    let (s, v) = json(
+        &app,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        alt.checkpoint(3).into_bytes(),
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "checkpoint_mismatch")
+    );
+    let (s, v) = json(
+        &app,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        forged.checkpoint(1).into_bytes(),
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::UNPROCESSABLE_ENTITY, "checkpoint_invalid")
+    );
     let (s, v) = json(&app, "GET", "/v1/devices/robot-7/proof?sequence=99", vec![]).await;
     assert_eq!((s, err_code(&v)), (StatusCode::NOT_FOUND, "no_such_record"));
     d.records.truncate(3);

@@ -196,13 +196,21 @@ struct Subscriber {
 }
 
 impl Subscriber {
+    /// `mosquitto_sub -t 'eds/flags/#' -C 1 -v`.
     fn start(host: &str, port: u16) -> Subscriber {
+        Self::start_counting(host, port, 1)
+    }
+
+    /// The same, exiting after `count` messages.
+    fn start_counting(host: &str, port: u16, count: usize) -> Subscriber {
         // -d prints the SUBACK, which tells when the subscription is in place; stdbuf keeps
         // the pipe line-buffered so we see it at once.
         let mut child = Command::new("stdbuf")
             .args(["-oL", "mosquitto_sub", "-h", host, "-p"])
             .arg(port.to_string())
-            .args(["-t", "eds/flags/#", "-C", "1", "-v", "-d", "-q", "1", "-i"])
+            .args(["-t", "eds/flags/#", "-C"])
+            .arg(count.to_string())
+            .args(["-v", "-d", "-q", "1", "-i"])
             .arg(unique("eds-test-sub"))
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -231,21 +239,31 @@ impl Subscriber {
     }
 
     /// The `topic payload` line of the one message it takes (`-C 1`), then the process exits.
-    fn message(mut self, timeout: Duration) -> (String, Value) {
+    fn message(self, timeout: Duration) -> (String, Value) {
+        self.messages(1, timeout).pop().unwrap()
+    }
+
+    /// The `count` messages it was started for, then the process exits.
+    fn messages(mut self, count: usize, timeout: Duration) -> Vec<(String, Value)> {
         let deadline = Instant::now() + timeout;
-        loop {
+        let mut out = Vec::new();
+        while out.len() < count {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.lines.recv_timeout(left) {
                 Ok(l) if l.starts_with("eds/flags/") => {
                     let (topic, payload) = l.split_once(' ').expect("-v prints 'topic payload'");
-                    let status = self.child.wait().unwrap();
-                    assert!(status.success(), "mosquitto_sub exited with {status}");
-                    return (topic.to_owned(), serde_json::from_str(payload).unwrap());
+                    out.push((topic.to_owned(), serde_json::from_str(payload).unwrap()));
                 }
                 Ok(_) => {}
-                Err(e) => panic!("no flag reached mosquitto_sub within {timeout:?}: {e}"),
+                Err(e) => panic!(
+                    "{} of {count} flags reached mosquitto_sub within {timeout:?}: {e}",
+                    out.len()
+                ),
             }
         }
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "mosquitto_sub exited with {status}");
+        out
     }
 }
 
@@ -321,6 +339,17 @@ impl PrivateBroker {
             );
             std::thread::sleep(Duration::from_millis(50));
         }
+    }
+
+    /// Sends a signal (`STOP`, `CONT`) to the broker process.
+    fn signal(&self, sig: &str) {
+        let pid = self.child.as_ref().expect("running").id();
+        let status = Command::new("kill")
+            .arg(format!("-{sig}"))
+            .arg(pid.to_string())
+            .status()
+            .unwrap();
+        assert!(status.success());
     }
 
     fn stop(&mut self) {
@@ -567,6 +596,85 @@ async fn broker_outage_delays_mqtt_only_and_sqs_is_sent_once() {
         "{received:?}"
     );
     assert_eq!(received.len(), 1, "{received:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn mqtt_sink_waits_for_a_late_broker_and_acks_every_publish_of_a_burst() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut broker = PrivateBroker::new(dir.path());
+    // The sink starts before its broker exists.
+    let mqtt = Arc::new(MqttSink::new(&mqtt_config("127.0.0.1", broker.port)));
+    let e = mqtt.publish(&flag_event("dev-late", 0)).await.unwrap_err();
+    assert!(matches!(e, SinkError::NotConnected(_)), "{e}");
+    assert!(!mqtt.wait_connected(Duration::from_millis(300)).await);
+
+    broker.start();
+    assert!(
+        mqtt.wait_connected(Duration::from_secs(15)).await,
+        "{mqtt:?}"
+    );
+    // More publishes at once than rumqttc's in-flight window (100): packet ids wrap around and
+    // every waiter must still get its own PUBACK.
+    const N: usize = 230;
+    let subscriber = Subscriber::start_counting("127.0.0.1", broker.port, N);
+    let device = unique("dev-burst");
+    let events: Vec<FlagEvent> = (0..N as u64).map(|i| flag_event(&device, i)).collect();
+    let tasks: Vec<_> = events
+        .iter()
+        .cloned()
+        .map(|e| {
+            let mqtt = mqtt.clone();
+            tokio::spawn(async move { mqtt.publish(&e).await })
+        })
+        .collect();
+    for t in tasks {
+        t.await.unwrap().unwrap();
+    }
+    let got = subscriber.messages(N, Duration::from_secs(20));
+    let hashes: std::collections::HashSet<String> = got
+        .iter()
+        .map(|(_, v)| v["record_hash"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(hashes.len(), N);
+    assert!(events.iter().all(|e| hashes.contains(&e.record_hash)));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn mqtt_publish_is_ok_only_once_the_broker_acked() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut broker = PrivateBroker::new(dir.path());
+    broker.start();
+    let mqtt = MqttSink::with_ack_timeout(
+        &mqtt_config("127.0.0.1", broker.port),
+        Duration::from_millis(1500),
+    );
+    assert!(
+        mqtt.wait_connected(Duration::from_secs(10)).await,
+        "{mqtt:?}"
+    );
+    mqtt.publish(&flag_event("dev-ack", 0)).await.unwrap();
+
+    // A frozen broker keeps the TCP connection open but sends no PUBACK.
+    let subscriber = Subscriber::start_counting("127.0.0.1", broker.port, 2);
+    broker.signal("STOP");
+    let started = Instant::now();
+    let late = flag_event("dev-ack", 1);
+    let e = mqtt.publish(&late).await.unwrap_err();
+    assert!(matches!(e, SinkError::Timeout(_)), "{e}");
+    assert!(e.is_retriable());
+    assert!(started.elapsed() >= Duration::from_millis(1400));
+
+    // Thawed, it takes the packet it had not read: a timeout means "maybe delivered", which
+    // is why the outbox may send a copy twice.
+    broker.signal("CONT");
+    let event = flag_event("dev-ack", 2);
+    mqtt.publish(&event).await.unwrap();
+    let got: Vec<Value> = subscriber
+        .messages(2, Duration::from_secs(10))
+        .into_iter()
+        .map(|(_, v)| v["record_hash"].clone())
+        .collect();
+    assert_eq!(got, vec![json!(late.record_hash), json!(event.record_hash)]);
 }
 
 // ---- (c) FlagEvent::from_record ---------------------------------------------------------

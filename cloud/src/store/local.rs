@@ -136,7 +136,11 @@ impl ObjectStore for LocalStore {
                 if name.starts_with('.') {
                     continue;
                 }
-                let key = if k.is_empty() { name } else { format!("{k}/{name}") };
+                let key = if k.is_empty() {
+                    name
+                } else {
+                    format!("{k}/{name}")
+                };
                 if e.path().is_dir() {
                     stack.push((e.path(), key));
                 } else {
@@ -146,7 +150,9 @@ impl ObjectStore for LocalStore {
         }
         out.retain(|k| {
             k.starts_with(prefix)
-                && k[dir_key.len()..].trim_start_matches('/').starts_with(name_prefix)
+                && k[dir_key.len()..]
+                    .trim_start_matches('/')
+                    .starts_with(name_prefix)
                 && start_after.is_none_or(|s| k.as_str() > s)
         });
         out.sort();
@@ -180,20 +186,60 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let s = LocalStore::open(dir.path()).unwrap();
         let k = "records/dev-1/00000000000000000001";
-        assert_eq!(s.put_if_absent(k, Bytes::from_static(b"a"), ObjectClass::Evidence).await.unwrap(), PutOutcome::Created);
-        assert_eq!(s.put_if_absent(k, Bytes::from_static(b"b"), ObjectClass::Evidence).await.unwrap(), PutOutcome::Exists);
+        assert_eq!(
+            s.put_if_absent(k, Bytes::from_static(b"a"), ObjectClass::Evidence)
+                .await
+                .unwrap(),
+            PutOutcome::Created
+        );
+        assert_eq!(
+            s.put_if_absent(k, Bytes::from_static(b"b"), ObjectClass::Evidence)
+                .await
+                .unwrap(),
+            PutOutcome::Exists
+        );
         assert_eq!(s.get(k).await.unwrap().unwrap(), Bytes::from_static(b"a"));
         let meta = std::fs::metadata(dir.path().join(k)).unwrap();
         assert!(meta.permissions().readonly());
-        assert!(matches!(s.delete_state(k).await, Err(StoreError::Immutable(_))));
-        s.put_if_absent("records/dev-1/00000000000000000000", Bytes::new(), ObjectClass::Evidence).await.unwrap();
-        s.put_if_absent("records/dev-2/00000000000000000000", Bytes::new(), ObjectClass::Evidence).await.unwrap();
+        assert!(matches!(
+            s.delete_state(k).await,
+            Err(StoreError::Immutable(_))
+        ));
+        s.put_if_absent(
+            "records/dev-1/00000000000000000000",
+            Bytes::new(),
+            ObjectClass::Evidence,
+        )
+        .await
+        .unwrap();
+        s.put_if_absent(
+            "records/dev-2/00000000000000000000",
+            Bytes::new(),
+            ObjectClass::Evidence,
+        )
+        .await
+        .unwrap();
         let l = s.list("records/dev-1/", None, 10).await.unwrap();
-        assert_eq!(l, vec!["records/dev-1/00000000000000000000".to_string(), k.to_string()]);
-        let l = s.list("records/dev-1/", Some("records/dev-1/00000000000000000000"), 10).await.unwrap();
+        assert_eq!(
+            l,
+            vec![
+                "records/dev-1/00000000000000000000".to_string(),
+                k.to_string()
+            ]
+        );
+        let l = s
+            .list(
+                "records/dev-1/",
+                Some("records/dev-1/00000000000000000000"),
+                10,
+            )
+            .await
+            .unwrap();
         assert_eq!(l, vec![k.to_string()]);
         assert!(s.get("../etc/passwd").await.is_err());
-        s.put_if_absent("outbox/ab", Bytes::new(), ObjectClass::State).await.unwrap();
+        s.put_if_absent("outbox/ab", Bytes::new(), ObjectClass::State)
+            .await
+            .unwrap();
         s.delete_state("outbox/ab").await.unwrap();
         assert!(!s.exists("outbox/ab").await.unwrap());
     }

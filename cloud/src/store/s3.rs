@@ -1,14 +1,18 @@
 //! The S3 backend: evidence under Object Lock COMPLIANCE retention.
 //!
 //! - [`S3Store::connect`] refuses a bucket whose Object Lock configuration is not `Enabled`:
-//!   evidence never goes to a bucket where it could be deleted or overwritten.
+//!   evidence never goes to a bucket where its versions could be deleted.
 //! - Every PUT is conditional (`If-None-Match: *`), so the first writer of a key wins and a
 //!   second replica gets [`PutOutcome::Exists`] (412 Precondition Failed). A 409
-//!   ConditionalRequestConflict (a racing conditional write on AWS) is resolved by re-reading:
-//!   `Exists` when the object is then there, another attempt otherwise.
-//! - Every PUT carries the SHA-256 of the body (`x-amz-checksum-sha256`), computed here, so the
-//!   server can reject a body damaged in transit. Some S3-compatible servers do not check it
-//!   (moto does not), so the checksum is a protection on AWS, not something tests can observe.
+//!   ConditionalRequestConflict (a racing conditional write on AWS) is resolved by re-reading
+//!   (HEAD): `Exists` when the object is then there, another attempt otherwise. A PUT that the
+//!   SDK retried after a lost response may report `Exists` for an object it wrote itself; the
+//!   caller re-reads and compares in any case.
+//! - Every PUT carries the SHA-256 of the body (`x-amz-checksum-sha256` with
+//!   `x-amz-sdk-checksum-algorithm: SHA256`, which S3 also requires on a PUT with Object Lock
+//!   headers), computed here, so the server can reject a body damaged in transit. Some
+//!   S3-compatible servers do not check it (moto does not), so the checksum protects on AWS
+//!   and tests can only check that the right value is sent.
 //! - Evidence is written with `x-amz-object-lock-mode: COMPLIANCE` and a retain-until date of
 //!   now + `retention_days`. State objects carry no lock headers (a bucket default retention
 //!   still applies to them). Retention is never changed after the write: this backend has no
@@ -98,7 +102,8 @@ impl S3Store {
         }
         if cfg.retention_days == 0 {
             return Err(StoreError::Backend(
-                "S3 retention_days must be at least 1: Object Lock needs a retain-until date in the future"
+                "S3 retention_days must be at least 1: Object Lock needs a retain-until date in \
+                 the future"
                     .into(),
             ));
         }
@@ -142,6 +147,11 @@ impl S3Store {
             store.create_bucket_if_missing(&cfg.region).await?;
         }
         store.check_object_lock().await?;
+        tracing::info!(
+            bucket = %store.bucket,
+            retention_days = store.retention_days,
+            "S3 store ready, Object Lock enabled"
+        );
         Ok(store)
     }
 

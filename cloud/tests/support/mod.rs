@@ -49,7 +49,11 @@ impl Device {
             key_id: key_id(&self.key.verifying_key()),
             sequence: seq,
             timestamp_ms: 1_765_000_000_000 + seq * 1000,
-            prev_hash: self.records.last().map(|r| r.hash).unwrap_or(GENESIS_PREV_HASH),
+            prev_hash: self
+                .records
+                .last()
+                .map(|r| r.hash)
+                .unwrap_or(GENESIS_PREV_HASH),
             sensor_serial: "SN-1".into(),
             reference_model: None,
             software_version: "eds/test".into(),
@@ -136,15 +140,17 @@ pub fn local_gate(dir: &std::path::Path, devices: &[DeviceConfig]) -> Arc<Gate> 
 
 /// A gate over any store.
 pub fn gate_over(store: Arc<dyn ObjectStore>, devices: &[DeviceConfig]) -> Arc<Gate> {
-    Arc::new(Gate::new(
-        store,
-        Registry::from_devices(devices).unwrap(),
-        SigningKey::from_bytes(&[0xc1; 32]),
-        "edgesentry/cloud/test".into(),
-        None,
-        Arc::new(Metrics::default()),
+    Arc::new(
+        Gate::new(
+            store,
+            Registry::from_devices(devices).unwrap(),
+            SigningKey::from_bytes(&[0xc1; 32]),
+            "edgesentry/cloud/test".into(),
+            None,
+            Arc::new(Metrics::default()),
+        )
+        .with_max_blob_bytes(1 << 20),
     )
-    .with_max_blob_bytes(1 << 20))
 }
 
 /// The router over a gate, with small limits so the limit tests are cheap.
