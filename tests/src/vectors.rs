@@ -495,33 +495,84 @@ pub fn write_all(out: &Path) {
     // signature and key edge cases
     let mut r = raw(&chain);
     add_order_to_s(&mut r[1]);
-    case("non_reduced_s", "record 1's S replaced by S + L (same signature modulo L, not reduced)", r, Some(good_cp.clone()), Some(("bad_signature", Some(1), Some(1))));
-    let dir = case("not_current_key", "record 3 signed by a key the regulator trusts (KX) that is not the chain's current key", raw(&sign_chain(&d, &|s| if s == 3 { kx.clone() } else { schedule(s) })), Some(good_cp.clone()), Some(("unknown_key", Some(3), Some(3))));
+    case(
+        "non_reduced_s",
+        "record 1's S replaced by S + L (same signature modulo L, not reduced)",
+        r,
+        Some(good_cp.clone()),
+        Some(("bad_signature", Some(1), Some(1))),
+    );
+    let dir = case(
+        "not_current_key",
+        "record 3 signed by a key the regulator trusts (KX) that is not the chain's current key",
+        raw(&sign_chain(&d, &|s| {
+            if s == 3 {
+                kx.clone()
+            } else {
+                schedule(s)
+            }
+        })),
+        Some(good_cp.clone()),
+        Some(("unknown_key", Some(3), Some(3))),
+    );
     let mut e = read_expect(&dir);
     e.pubkeys.push(hexkey(KX_SEED));
     write_expect(&dir, &e);
     let mut dr = d.clone();
     dr[2].body.payload = vec![0u8; 32]; // y = 0: a point of small order
     let weak = sign_chain(&dr, &schedule);
-    case("rotation_weak_key", "the rotation at sequence 2 introduces a small-order (weak) key", raw(&weak), Some(good_cp.clone()), Some(("malformed", Some(2), Some(2))));
+    case(
+        "rotation_weak_key",
+        "the rotation at sequence 2 introduces a small-order (weak) key",
+        raw(&weak),
+        Some(good_cp.clone()),
+        Some(("malformed", Some(2), Some(2))),
+    );
     let mut dr = d.clone();
-    dr[2].body.payload = SigningKey::from_bytes(&K1_SEED).verifying_key().to_bytes().to_vec();
+    dr[2].body.payload = SigningKey::from_bytes(&K1_SEED)
+        .verifying_key()
+        .to_bytes()
+        .to_vec();
     let selfrot = sign_chain(&dr, &|s| schedule(s.min(2)));
-    case("rotation_to_same_key", "the rotation at sequence 2 introduces the key already in force", raw(&selfrot), Some(good_cp.clone()), Some(("malformed", Some(2), Some(2))));
+    case(
+        "rotation_to_same_key",
+        "the rotation at sequence 2 introduces the key already in force",
+        raw(&selfrot),
+        Some(good_cp.clone()),
+        Some(("malformed", Some(2), Some(2))),
+    );
     let mut r = raw(&chain);
     let n = r[3].len();
     r[3][n - 1] ^= 0x01;
-    let dir = case("bad_signature_then_truncated", "record 3's signature broken and the last record cut: the earlier failure is reported", r, Some(good_cp.clone()), Some(("bad_signature", Some(3), Some(3))));
+    let dir = case(
+        "bad_signature_then_truncated",
+        "record 3's signature broken and the last record cut: the earlier failure is reported",
+        r,
+        Some(good_cp.clone()),
+        Some(("bad_signature", Some(3), Some(3))),
+    );
     let p = dir.join("bundle/records.bin");
     let b = std::fs::read(&p).expect("records");
     std::fs::write(&p, &b[..b.len() - 30]).expect("records");
-    let dir = case("frame_length_out_of_range", "record 2's frame length prefix set to 200000", raw(&chain), Some(good_cp.clone()), Some(("malformed", Some(2), None)));
+    let dir = case(
+        "frame_length_out_of_range",
+        "record 2's frame length prefix set to 200000",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("malformed", Some(2), None)),
+    );
     let p = dir.join("bundle/records.bin");
     let mut b = std::fs::read(&p).expect("records");
     let off = 8 + 4 + chain[0].bytes.len() + 4 + chain[1].bytes.len();
     b[off..off + 4].copy_from_slice(&200_000u32.to_be_bytes());
     std::fs::write(&p, &b).expect("records");
-    let dir = case("bad_stream_magic", "records.bin does not start with EDSRECS1", raw(&chain), Some(good_cp.clone()), Some(("malformed", None, None)));
+    let dir = case(
+        "bad_stream_magic",
+        "records.bin does not start with EDSRECS1",
+        raw(&chain),
+        Some(good_cp.clone()),
+        Some(("malformed", None, None)),
+    );
     let p = dir.join("bundle/records.bin");
     let mut b = std::fs::read(&p).expect("records");
     b[7] = b'2';

@@ -1,0 +1,287 @@
+//! The edge ledger: Ed25519-signed, BLAKE3 hash-chained records in a local sled 0.34 store.
+//!
+//! - [`Ledger::open`] creates or reopens a store and checks that its tail is consistent (a torn
+//!   or altered tail is a [`LedgerError::Corrupt`] naming the sequence, never repaired).
+//! - [`Ledger::append`] / [`Ledger::append_batch`] store blobs (content-addressed by BLAKE3) and
+//!   signed records, the Merkle frontier and a freshly signed checkpoint in one sled
+//!   transaction, then return only once the data is durable (`db.flush()`). Concurrent callers
+//!   share flushes (group commit).
+//! - [`Ledger::rotate_key`] appends a key-rotation record signed by the old key.
+//! - [`Ledger::export`] writes an evidence bundle; [`Ledger::verify`] re-verifies the whole chain.
+//!
+//! Nothing is ever deleted from the store. Layout of the trees and meta keys: [`store`].
+
+mod append;
+mod error;
+mod export;
+pub mod store;
+mod verify;
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicU64;
+use std::sync::{Mutex, MutexGuard};
+
+use ed25519_dalek::VerifyingKey;
+use eds_proto::record::{DeviceId, Hash, RecordKind, ReferenceModel};
+
+pub use error::LedgerError;
+pub use export::{ExportSummary, TreeBlobSource};
+
+use store::State;
+
+/// Software version recorded by this build: `eds/<crate version>`.
+pub const SOFTWARE_VERSION: &str = concat!("eds/", env!("CARGO_PKG_VERSION"));
+
+/// The last record of the ledger.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Head {
+    /// Its sequence number (the ledger holds `sequence + 1` records).
+    pub sequence: u64,
+    /// Its record hash.
+    pub hash: Hash,
+    /// Its timestamp (ms since the Unix epoch).
+    pub timestamp_ms: u64,
+}
+
+/// A record that has been durably appended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Appended {
+    /// Its sequence number.
+    pub sequence: u64,
+    /// Its record hash.
+    pub hash: Hash,
+}
+
+/// What to append: everything of a record except what the ledger fills in (sequence, previous
+/// hash, key id, signature).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Entry {
+    /// Record kind (not [`RecordKind::KeyRotation`]: use [`Ledger::rotate_key`]).
+    pub kind: RecordKind,
+    /// Device id; the first record binds it and every later one must repeat it.
+    pub device_id: DeviceId,
+    /// Sensor serial number (0–128 printable ASCII bytes).
+    pub sensor_serial: String,
+    /// Design model compared against, if any.
+    pub reference_model: Option<ReferenceModel>,
+    /// Software that produced the record, e.g. [`SOFTWARE_VERSION`].
+    pub software_version: String,
+    /// Attachments as `(name, media type, content)`, in any order (the ledger sorts them by
+    /// name; duplicate names are refused).
+    pub blobs: Vec<(String, String, Vec<u8>)>,
+    /// Kind-specific inline data (at most 64 KiB).
+    pub payload: Vec<u8>,
+    /// Milliseconds since the Unix epoch. `None` = now, raised to the previous record's
+    /// timestamp if the clock went backwards; an explicit value earlier than the previous
+    /// record's is refused.
+    pub timestamp_ms: Option<u64>,
+}
+
+impl Entry {
+    /// An entry with no blobs, no payload, no sensor serial or reference model, this build's
+    /// [`SOFTWARE_VERSION`] and the current time.
+    pub fn new(kind: RecordKind, device_id: DeviceId) -> Self {
+        Entry {
+            kind,
+            device_id,
+            sensor_serial: String::new(),
+            reference_model: None,
+            software_version: SOFTWARE_VERSION.to_owned(),
+            blobs: Vec::new(),
+            payload: Vec::new(),
+            timestamp_ms: None,
+        }
+    }
+
+    /// Adds a blob.
+    pub fn with_blob(
+        mut self,
+        name: impl Into<String>,
+        media_type: impl Into<String>,
+        content: Vec<u8>,
+    ) -> Self {
+        self.blobs.push((name.into(), media_type.into(), content));
+        self
+    }
+
+    /// Sets the payload.
+    pub fn with_payload(mut self, payload: Vec<u8>) -> Self {
+        self.payload = payload;
+        self
+    }
+}
+
+/// An open edge ledger. Cheap to share between threads (`&Ledger` is `Sync`): writers are
+/// serialized internally and share flushes.
+#[derive(Debug)]
+pub struct Ledger {
+    path: PathBuf,
+    db: sled::Db,
+    records: sled::Tree,
+    blobs: sled::Tree,
+    meta: sled::Tree,
+    receipts: sled::Tree,
+    /// Writer state; held for read-head / sign / insert.
+    state: Mutex<State>,
+    /// Number of records whose transaction has committed (not necessarily durable).
+    written: AtomicU64,
+    /// Number of records known durable; held while flushing.
+    durable: Mutex<u64>,
+    /// Number of flushes issued.
+    flushes: AtomicU64,
+}
+
+/// How long [`Ledger::open`] waits for sled's file lock (a handle dropped just before may still
+/// be releasing it: sled frees its file from deferred, epoch-based garbage collection).
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
+
+fn open_db(path: &Path) -> sled::Result<sled::Db> {
+    let start = std::time::Instant::now();
+    loop {
+        match sled::Config::new().path(path).open() {
+            Err(sled::Error::Io(e))
+                if e.to_string().contains("could not acquire lock")
+                    && start.elapsed() < LOCK_WAIT =>
+            {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            other => return other,
+        }
+    }
+}
+
+impl Ledger {
+    /// Opens the ledger in `dir`, creating it if missing, and checks its tail. Another process
+    /// holding the ledger open makes this fail (after waiting a few seconds for the lock).
+    pub fn open(dir: impl AsRef<Path>) -> Result<Self, LedgerError> {
+        let path = dir.as_ref().to_path_buf();
+        std::fs::create_dir_all(&path).map_err(|source| LedgerError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let storage = |source| LedgerError::Storage {
+            path: path.clone(),
+            source,
+        };
+        let db = open_db(&path).map_err(storage)?;
+        let records = db.open_tree("records").map_err(storage)?;
+        let blobs = db.open_tree("blobs").map_err(storage)?;
+        let meta = db.open_tree("meta").map_err(storage)?;
+        let receipts = db.open_tree("receipts").map_err(storage)?;
+        let state = store::load_state(&path, &meta)?;
+        store::check_tail(&path, &records, &state)?;
+        let len = state.len();
+        Ok(Ledger {
+            path,
+            db,
+            records,
+            blobs,
+            meta,
+            receipts,
+            state: Mutex::new(state),
+            written: AtomicU64::new(len),
+            durable: Mutex::new(len),
+            flushes: AtomicU64::new(0),
+        })
+    }
+
+    /// Opens an existing ledger; [`LedgerError::NotFound`] if `dir` holds none (so that a typo
+    /// in a read-only command does not create an empty store).
+    pub fn open_existing(dir: impl AsRef<Path>) -> Result<Self, LedgerError> {
+        let dir = dir.as_ref();
+        if !dir.join("db").is_file() || !dir.join("conf").is_file() {
+            return Err(LedgerError::NotFound {
+                path: dir.to_owned(),
+            });
+        }
+        Self::open(dir)
+    }
+
+    /// The ledger directory.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn lock_state(&self) -> Result<MutexGuard<'_, State>, LedgerError> {
+        self.state.lock().map_err(|_| LedgerError::Poisoned)
+    }
+
+    fn storage(&self) -> impl Fn(sled::Error) -> LedgerError + '_ {
+        |source| LedgerError::Storage {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// The last record, or `None` for an empty ledger.
+    pub fn head(&self) -> Result<Option<Head>, LedgerError> {
+        Ok(self.lock_state()?.head)
+    }
+
+    /// Number of records.
+    pub fn len(&self) -> Result<u64, LedgerError> {
+        Ok(self.lock_state()?.len())
+    }
+
+    /// True when the ledger has no records.
+    pub fn is_empty(&self) -> Result<bool, LedgerError> {
+        Ok(self.len()? == 0)
+    }
+
+    /// The device id bound by the first record.
+    pub fn device_id(&self) -> Result<Option<DeviceId>, LedgerError> {
+        Ok(self.lock_state()?.device_id.clone())
+    }
+
+    /// The key that must sign the next record (`None` before the first record).
+    pub fn active_key(&self) -> Result<Option<VerifyingKey>, LedgerError> {
+        Ok(self.lock_state()?.active_key)
+    }
+
+    /// Every public key this ledger has used, in order of introduction (the first is the
+    /// genesis key).
+    pub fn public_keys(&self) -> Result<Vec<VerifyingKey>, LedgerError> {
+        Ok(self.lock_state()?.keys.clone())
+    }
+
+    /// The latest signed checkpoint (C2SP signed note text), `None` for an empty ledger.
+    pub fn checkpoint(&self) -> Result<Option<String>, LedgerError> {
+        Ok(self.lock_state()?.checkpoint.clone())
+    }
+
+    /// The current Merkle tree root over the record hashes (RFC 6962, SHA-256).
+    pub fn merkle_root(&self) -> Result<[u8; 32], LedgerError> {
+        Ok(self.lock_state()?.frontier.root())
+    }
+
+    /// The encoded record with sequence number `seq`.
+    pub fn get(&self, seq: u64) -> Result<Option<sled::IVec>, LedgerError> {
+        self.records
+            .get(store::seq_key(seq))
+            .map_err(self.storage())
+    }
+
+    /// Encoded records with sequence numbers in `range`, in order, as `(sequence, bytes)`.
+    pub fn range(
+        &self,
+        range: Range<u64>,
+    ) -> impl Iterator<Item = Result<(u64, sled::IVec), LedgerError>> + '_ {
+        let lo = store::seq_key(range.start);
+        let hi = store::seq_key(range.end.max(range.start));
+        self.records.range(lo..hi).map(move |kv| {
+            let (k, v) = kv.map_err(self.storage())?;
+            Ok((store::parse_seq_key(&self.path, &k)?, v))
+        })
+    }
+
+    /// The content of the blob with BLAKE3 hash `hash`.
+    pub fn blob(&self, hash: &Hash) -> Result<Option<sled::IVec>, LedgerError> {
+        self.blobs.get(hash).map_err(self.storage())
+    }
+
+    /// The `receipts` tree, where the cloud's receipts are kept (reserved for the uplink).
+    pub fn receipts(&self) -> &sled::Tree {
+        &self.receipts
+    }
+}
