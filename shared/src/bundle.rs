@@ -429,25 +429,26 @@ fn check_checkpoint(
         message,
     };
     let path = dir.join(CHECKPOINT_FILE);
-    let text =
-        match std::fs::read(&path) {
-            Ok(bytes) => match String::from_utf8(bytes) {
-                Ok(t) => t,
-                Err(_) => {
-                    return Err(fail(
-                        "checkpoint_invalid",
-                        format!("{CHECKPOINT_FILE} is not UTF-8"),
-                    ))
-                }
-            },
-            Err(e) => return Err(fail(
+    let text = match std::fs::read(&path) {
+        Ok(bytes) => match String::from_utf8(bytes) {
+            Ok(t) => t,
+            Err(_) => {
+                return Err(fail(
+                    "checkpoint_invalid",
+                    format!("{CHECKPOINT_FILE} is not UTF-8"),
+                ))
+            }
+        },
+        Err(e) => {
+            return Err(fail(
                 "checkpoint_missing",
                 format!(
                     "{}: {e}: without a signed checkpoint, withheld records cannot be ruled out",
                     path.display()
                 ),
-            )),
-        };
+            ))
+        }
+    };
     let origin = device_origin(chain.device_id().as_str());
     // Any key that signed the chain, the key in force at its end (possibly introduced by a
     // final rotation and not used yet), or a trusted active key may sign it.

@@ -531,7 +531,9 @@ impl ChainVerifier {
                 .map_err(|e| bad(format!("key_rotation key is not usable: {e}")))?;
             let new_id = key_id(&key);
             if new_id == body.key_id {
-                return Err(bad("key_rotation introduces the key already in force".into()));
+                return Err(bad(
+                    "key_rotation introduces the key already in force".into()
+                ));
             }
             if self.retired.iter().any(|(k, _)| *k == new_id) {
                 return Err(bad("key_rotation re-introduces a retired key".into()));
