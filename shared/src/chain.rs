@@ -29,8 +29,10 @@ use eds_proto::{DecodeError, DeviceId, KeyId};
 use crate::keys::{key_id, KeyStatus, TrustedKeys};
 use crate::sign::record_hash;
 
-/// Signatures verified per batch.
-const BATCH: usize = 256;
+/// Signatures collected before a batch verification.
+const BATCH: usize = 2048;
+/// Below this many pending signatures a batch is verified on the calling thread only.
+const PARALLEL_MIN: usize = 256;
 
 /// Where blob contents are found (a bundle's `blobs/` folder, the ledger's blob tree, S3).
 pub trait BlobSource {
@@ -182,6 +184,14 @@ impl Failure {
     }
 }
 
+/// Batch-verifies the signatures of `jobs` (ed25519-dalek `verify_batch`).
+fn batch_ok(jobs: &[Pending]) -> bool {
+    let msgs: Vec<&[u8]> = jobs.iter().map(|p| p.message.as_slice()).collect();
+    let sigs: Vec<Signature> = jobs.iter().map(|p| p.signature).collect();
+    let keys: Vec<VerifyingKey> = jobs.iter().map(|p| p.key).collect();
+    ed25519_dalek::verify_batch(&msgs, &sigs, &keys).is_ok()
+}
+
 /// The first failure of a chain: where and why.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("record #{index}{}: {failure}", .sequence.map(|s| format!(" (sequence {s})")).unwrap_or_default())]
@@ -288,6 +298,7 @@ struct Pending {
 #[derive(Clone)]
 pub struct ChainVerifier {
     check_blobs: bool,
+    threads: usize,
     trust: TrustedKeys,
     /// Keys retired by rotation: key id → sequence of the rotation record.
     retired: Vec<(KeyId, u64)>,
@@ -318,6 +329,7 @@ impl ChainVerifier {
     pub fn new(trust: TrustedKeys) -> Self {
         ChainVerifier {
             check_blobs: true,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get().min(8)),
             trust,
             retired: Vec::new(),
             used_keys: Vec::new(),
@@ -344,6 +356,13 @@ impl ChainVerifier {
     /// the registry's revocations.)
     pub fn revoke_key(&mut self, key: &VerifyingKey) {
         self.trust.insert(*key, KeyStatus::Revoked);
+    }
+
+    /// Verifies signature batches on up to `n` threads (default: the available cores, at most
+    /// 8). The verdict does not depend on it.
+    pub fn with_threads(mut self, n: usize) -> Self {
+        self.threads = n.max(1);
+        self
     }
 
     /// Number of records accepted so far (the next expected sequence).
@@ -449,10 +468,19 @@ impl ChainVerifier {
             return Ok(());
         }
         let pending = std::mem::take(&mut self.pending);
-        let msgs: Vec<&[u8]> = pending.iter().map(|p| p.message.as_slice()).collect();
-        let sigs: Vec<Signature> = pending.iter().map(|p| p.signature).collect();
-        let keys: Vec<VerifyingKey> = pending.iter().map(|p| p.key).collect();
-        if ed25519_dalek::verify_batch(&msgs, &sigs, &keys).is_ok() {
+        let ok = if self.threads > 1 && pending.len() >= PARALLEL_MIN {
+            let per = pending.len().div_ceil(self.threads);
+            std::thread::scope(|scope| {
+                let jobs: Vec<_> = pending
+                    .chunks(per)
+                    .map(|chunk| scope.spawn(move || batch_ok(chunk)))
+                    .collect();
+                jobs.into_iter().all(|j| j.join().unwrap_or(false))
+            })
+        } else {
+            batch_ok(&pending)
+        };
+        if ok {
             self.pending = pending;
             self.pending.clear();
             return Ok(());
