@@ -1,0 +1,1020 @@
+openapi: 3.0.3
+info:
+  title: EdgeSentry cloud ingest (eds-cloud)
+  version: 0.1.0
+  description: |
+    The HTTP API of `eds-cloud serve` (crate `cloud/`, router in `cloud/src/api.rs`).
+    The prose reference, with the protocol rules this file cannot express (idempotency,
+    equivocation evidence, resumable blob uploads, receipts, storage layout, configuration,
+    flag events, metrics), is `docs/api.md`. Byte formats are in `docs/formats.md`.
+
+    The service has no authentication of its own: integrity comes from the device signatures
+    that it re-verifies on every record. Put it behind whatever access control the
+    deployment needs.
+
+    Errors raised by the service are JSON, `{"error": {"code", "message", "index"?,
+    "sequence"?}}`, with a stable `code`. Requests that fail before they reach the service
+    logic (a path segment or query parameter that does not parse, a body that is not UTF-8
+    where text is expected, a body above the route's size limit) are answered by the HTTP
+    framework with a one-line `text/plain` message and no code; they are listed below as
+    `text/plain` responses.
+
+    The request `Content-Type` is not checked by any route; the media types below are the
+    ones clients should send.
+  license:
+    name: See the repository
+servers:
+  - url: http://127.0.0.1:8080
+    description: the default `listen` address
+
+tags:
+  - name: records
+  - name: receipts
+  - name: export
+  - name: blobs
+  - name: operations
+
+paths:
+  /v1/devices/{device}/records:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    post:
+      tags: [records]
+      operationId: submitRecords
+      summary: Submit a batch of signed records
+      description: |
+        The body is a record stream (`docs/formats.md` §3: `EDSRECS1` then length-prefixed
+        records, in sequence order). The whole batch is decoded and verified against the
+        device registry and the stored chain before anything is written; a refused batch
+        writes nothing (except the evidence of an equivocation). Records already stored
+        byte for byte are acknowledged as `duplicate`, so a batch may overlap what the
+        server already has. Body limit: `limits.max_batch_bytes` (default 8 MiB).
+      requestBody:
+        required: true
+        content:
+          application/vnd.edgesentry.records:
+            schema:
+              type: string
+              format: binary
+      responses:
+        '200':
+          description: Every record of the batch is stored (now, or already before).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BatchOutcome'
+        '400':
+          description: |
+            JSON: the body is not a well-formed record stream (`truncated`, `malformed`,
+            `trailing_bytes`; `index` is the position of the offending frame, 0 for problems
+            of the stream header). text/plain: the `device` path segment is not valid UTF-8.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/DecodeErrorCodes'
+            text/plain:
+              schema:
+                $ref: '#/components/schemas/PlainText'
+        '404':
+          $ref: '#/components/responses/UnknownDevice'
+        '409':
+          description: |
+            `equivocation`: a different, validly signed record is already stored for this
+            sequence. The received record is kept as evidence and an alert is logged.
+            `index` and `sequence` name the record.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/EquivocationCode'
+        '413':
+          $ref: '#/components/responses/BodyTooLarge'
+        '422':
+          description: |
+            A record failed verification (reason codes of `docs/formats.md` §5; `index` is
+            the position in the batch, `sequence` the record's sequence when it decoded).
+            `empty_chain` is a stream with no record. `malformed` here is a `key_rotation`
+            record whose new key is unusable.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/ChainErrorCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+    get:
+      tags: [export]
+      operationId: getRecords
+      summary: Read stored records back as a record stream
+      description: |
+        Records `from..=to` (sequence numbers), clamped to the stored head. An empty range
+        (including a device with no records) is a stream of just the 8-byte header.
+      parameters:
+        - name: from
+          in: query
+          required: false
+          description: First sequence (default 0).
+          schema:
+            type: integer
+            minimum: 0
+            maximum: 18446744073709551615
+            default: 0
+        - name: to
+          in: query
+          required: false
+          description: Last sequence, inclusive (default the head).
+          schema:
+            type: integer
+            minimum: 0
+            maximum: 18446744073709551615
+      responses:
+        '200':
+          description: A record stream (`docs/formats.md` §3).
+          content:
+            application/vnd.edgesentry.records:
+              schema:
+                type: string
+                format: binary
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          description: |
+            `unknown_device`; or `no_such_record` when a record the chain state says is
+            stored cannot be read from the store (should never happen).
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/NotFoundDeviceOrRecordCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/devices/{device}/head:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    get:
+      tags: [records]
+      operationId: getHead
+      summary: The device's stored head
+      responses:
+        '200':
+          description: The last stored record.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Head'
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          description: '`unknown_device`, or `no_records` when nothing is stored for the device.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/NotFoundDeviceOrNoRecordsCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/devices/{device}/checkpoints:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    post:
+      tags: [receipts]
+      operationId: postCheckpoint
+      summary: Submit a device checkpoint; get it back countersigned (the receipt)
+      description: |
+        The body is a signed note (`docs/formats.md` §8) whose text is a checkpoint with
+        origin `edgesentry/device/{device}`, signed by a key that signed a stored record of
+        the device. Its size must not exceed the stored record count and its root must be
+        the Merkle root of the first `size` stored records. The cloud adds its own signature
+        line (key name `cloud_name`), stores the note and returns it. Body limit 64 KiB.
+        Re-submitting a checkpoint of a size already countersigned returns the stored note.
+      requestBody:
+        required: true
+        content:
+          text/plain:
+            schema:
+              type: string
+      responses:
+        '200':
+          description: The receipt.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Receipt'
+        '400':
+          description: The body is not valid UTF-8, or the `device` path segment is not.
+          content:
+            text/plain:
+              schema:
+                $ref: '#/components/schemas/PlainText'
+        '404':
+          $ref: '#/components/responses/UnknownDevice'
+        '409':
+          description: '`records_missing`: the checkpoint covers more records than are stored; push the records first.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/RecordsMissingCode'
+        '413':
+          $ref: '#/components/responses/BodyTooLarge'
+        '422':
+          description: |
+            `checkpoint_invalid` (not a valid signed checkpoint, wrong origin, or not signed
+            by a key of the device's stored chain) or `checkpoint_mismatch` (size 0, or its
+            root differs from the stored chain's).
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/CheckpointCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/devices/{device}/checkpoint:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    get:
+      tags: [receipts]
+      operationId: getCheckpoint
+      summary: The latest (largest) countersigned checkpoint
+      responses:
+        '200':
+          description: The countersigned signed note, exactly as stored.
+          content:
+            text/plain:
+              schema:
+                type: string
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          description: '`unknown_device`, or `no_checkpoint` when none was countersigned yet.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/NotFoundDeviceOrNoCheckpointCodes'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/devices/{device}/proof:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    get:
+      tags: [receipts]
+      operationId: getInclusionProof
+      summary: RFC 6962 inclusion proof of one record
+      parameters:
+        - name: sequence
+          in: query
+          required: true
+          description: The record's sequence (= leaf index).
+          schema:
+            type: integer
+            minimum: 0
+            maximum: 18446744073709551615
+        - name: size
+          in: query
+          required: false
+          description: |
+            Tree size to prove against. Default: the size of the latest countersigned
+            checkpoint, else the number of stored records.
+          schema:
+            type: integer
+            minimum: 0
+            maximum: 18446744073709551615
+      responses:
+        '200':
+          description: The proof.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/InclusionProof'
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          description: '`unknown_device`, or `no_such_record` when `size` exceeds the stored records or `sequence >= size`.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/NotFoundDeviceOrRecordCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/devices/{device}/bundle:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    get:
+      tags: [export]
+      operationId: getBundle
+      summary: Evidence bundle as a tar archive
+      description: |
+        A tar of one folder `bundle/` in the layout of `docs/formats.md` §6: records
+        `0..=to` (default all), the stored blobs they reference (blobs not uploaded yet are
+        absent), the public keys that signed the device's chain, and the latest countersigned
+        checkpoint whose size is at most the number of exported records (absent when there
+        is none). Built in memory.
+      parameters:
+        - name: to
+          in: query
+          required: false
+          description: Last sequence to include (default the head).
+          schema:
+            type: integer
+            minimum: 0
+            maximum: 18446744073709551615
+      responses:
+        '200':
+          description: The bundle.
+          headers:
+            Content-Disposition:
+              required: true
+              description: '`attachment; filename="{device}-bundle.tar"`'
+              schema:
+                type: string
+          content:
+            application/x-tar:
+              schema:
+                type: string
+                format: binary
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          description: '`unknown_device`, `no_records`, or `no_such_record` (a stored record cannot be read; should never happen).'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/NotFoundBundleCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/blobs/{hash}:
+    parameters:
+      - $ref: '#/components/parameters/BlobHash'
+    get:
+      tags: [blobs]
+      operationId: getBlobStatus
+      summary: What the server holds of a blob (ask this before uploading)
+      responses:
+        '200':
+          description: Upload state.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BlobStatus'
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '409':
+          $ref: '#/components/responses/BlobNotReferenced'
+        '422':
+          $ref: '#/components/responses/InvalidHash'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/blobs/{hash}/chunks/{offset}:
+    parameters:
+      - $ref: '#/components/parameters/BlobHash'
+      - name: offset
+        in: path
+        required: true
+        description: Byte offset of the chunk in the blob.
+        schema:
+          type: integer
+          minimum: 0
+          maximum: 18446744073709551615
+    put:
+      tags: [blobs]
+      operationId: putBlobChunk
+      summary: Upload one chunk of a blob
+      description: |
+        The chunk covers `[offset, offset + length)` and must lie inside the length that the
+        referencing record states. When the received chunks cover the whole blob, they are
+        joined and checked against the BLAKE3 in the path, and the blob is stored. Body
+        limit: `limits.max_chunk_bytes` (default 4 MiB). Once the blob is complete, further
+        chunks are acknowledged without being stored or compared.
+      requestBody:
+        required: true
+        content:
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+      responses:
+        '200':
+          description: The upload state after this chunk.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BlobStatus'
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '409':
+          $ref: '#/components/responses/BlobNotReferenced'
+        '413':
+          description: |
+            JSON `blob_too_large`: the referencing record states a length above
+            `limits.max_blob_bytes`. text/plain: the chunk is above `limits.max_chunk_bytes`.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/BlobTooLargeCode'
+            text/plain:
+              schema:
+                $ref: '#/components/schemas/PlainText'
+        '422':
+          description: |
+            `invalid_hash` (the path is not 64 hex digits), `chunk_out_of_range` (the chunk
+            does not lie inside the blob, or is empty for a non-empty blob) or
+            `blob_hash_mismatch` (the completed upload does not hash to `hash`; every chunk
+            is discarded and the upload starts over).
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/ChunkCodes'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/blobs/{hash}/content:
+    parameters:
+      - $ref: '#/components/parameters/BlobHash'
+    get:
+      tags: [blobs]
+      operationId: getBlobContent
+      summary: A stored blob's bytes
+      responses:
+        '200':
+          description: The blob content (its BLAKE3 is `hash`).
+          content:
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          description: '`no_such_blob`: the blob is not (completely) uploaded.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/NoSuchBlobCode'
+        '422':
+          $ref: '#/components/responses/InvalidHash'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /healthz:
+    get:
+      tags: [operations]
+      operationId: healthz
+      summary: Liveness (does not touch the store)
+      responses:
+        '200':
+          description: The process is serving.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+
+  /readyz:
+    get:
+      tags: [operations]
+      operationId: readyz
+      summary: Readiness (lists one key of the store)
+      responses:
+        '200':
+          description: The store answers.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+        '503':
+          description: '`storage_unavailable`: the store does not answer. (No `Retry-After` header on this route.)'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/StorageUnavailableCode'
+
+  /metrics:
+    get:
+      tags: [operations]
+      operationId: metrics
+      summary: Prometheus metrics (text exposition format 0.0.4)
+      responses:
+        '200':
+          description: Counters (see docs/api.md § Metrics).
+          content:
+            text/plain:
+              schema:
+                type: string
+
+components:
+  parameters:
+    Device:
+      name: device
+      in: path
+      required: true
+      description: |
+        Device id as registered (`docs/formats.md` §2.1: 1–64 bytes of `[A-Za-z0-9._:-]`,
+        first a letter or digit). Any other value is simply not registered (404
+        `unknown_device`).
+      schema:
+        type: string
+        pattern: '^[A-Za-z0-9][A-Za-z0-9._:-]{0,63}$'
+      example: demo-01
+    BlobHash:
+      name: hash
+      in: path
+      required: true
+      description: BLAKE3 of the blob content, 64 hex digits (upper-case digits are accepted).
+      schema:
+        type: string
+        pattern: '^[0-9a-fA-F]{64}$'
+      examples:
+        pending:
+          summary: referenced by a record, not uploaded (the fixture of infra/schemathesis.sh)
+          value: dad759e96515df0c5b33fd8e498347fd2df730d8899a692ed48bba4c7ccb717b
+        stored:
+          summary: referenced and uploaded (the fixture of infra/schemathesis.sh)
+          value: 957ee475d2ae90948c4aacca8caf9853e06177102df4c7839a0f797cd2646fc2
+
+  headers:
+    RetryAfter:
+      required: true
+      description: Always `1` (seconds).
+      schema:
+        type: string
+        enum: ['1']
+
+  responses:
+    RequestRejected:
+      description: |
+        A path segment or query parameter does not parse (not UTF-8, not an unsigned 64-bit
+        integer, a required parameter missing, a parameter given twice). Answered by the
+        HTTP framework: a one-line message, no error code.
+      content:
+        text/plain:
+          schema:
+            $ref: '#/components/schemas/PlainText'
+    BodyTooLarge:
+      description: The body is above the route's size limit (a one-line message, no error code).
+      content:
+        text/plain:
+          schema:
+            $ref: '#/components/schemas/PlainText'
+    UnknownDevice:
+      description: '`unknown_device`: the device is not in the registry.'
+      content:
+        application/json:
+          schema:
+            allOf:
+              - $ref: '#/components/schemas/Error'
+              - $ref: '#/components/schemas/UnknownDeviceCode'
+    StoredChainInvalid:
+      description: |
+        `stored_chain_invalid`: replaying the device's stored records failed (should never
+        happen; investigate). The message is generic; details are in the server log.
+      content:
+        application/json:
+          schema:
+            allOf:
+              - $ref: '#/components/schemas/Error'
+              - $ref: '#/components/schemas/StoredChainInvalidCode'
+    StorageUnavailable:
+      description: '`storage_unavailable`: the object store failed; retry later. Nothing was acknowledged.'
+      headers:
+        Retry-After:
+          $ref: '#/components/headers/RetryAfter'
+      content:
+        application/json:
+          schema:
+            allOf:
+              - $ref: '#/components/schemas/Error'
+              - $ref: '#/components/schemas/StorageUnavailableCode'
+    BlobNotReferenced:
+      description: '`blob_not_referenced`: no stored record references this blob; push its record first.'
+      content:
+        application/json:
+          schema:
+            allOf:
+              - $ref: '#/components/schemas/Error'
+              - $ref: '#/components/schemas/BlobNotReferencedCode'
+    InvalidHash:
+      description: '`invalid_hash`: the path segment is not 64 hex digits.'
+      content:
+        application/json:
+          schema:
+            allOf:
+              - $ref: '#/components/schemas/Error'
+              - $ref: '#/components/schemas/InvalidHashCode'
+
+  schemas:
+    Hex32:
+      type: string
+      description: 32 bytes as 64 lower-case hex digits.
+      pattern: '^[0-9a-f]{64}$'
+
+    PlainText:
+      type: string
+      description: A human-readable one-line message.
+
+    Error:
+      type: object
+      description: The error envelope of every error the service itself raises.
+      required: [error]
+      additionalProperties: false
+      properties:
+        error:
+          type: object
+          required: [code, message]
+          additionalProperties: false
+          properties:
+            code:
+              type: string
+              description: Stable machine-readable code (docs/api.md § Errors).
+              enum:
+                - unknown_device
+                - truncated
+                - malformed
+                - trailing_bytes
+                - empty_chain
+                - device_mismatch
+                - wrong_genesis
+                - sequence_gap
+                - sequence_regression
+                - unknown_key
+                - revoked_key
+                - bad_signature
+                - prev_hash_mismatch
+                - timestamp_regression
+                - equivocation
+                - checkpoint_invalid
+                - checkpoint_mismatch
+                - records_missing
+                - invalid_hash
+                - blob_not_referenced
+                - blob_too_large
+                - chunk_out_of_range
+                - blob_hash_mismatch
+                - no_records
+                - no_checkpoint
+                - no_such_record
+                - no_such_blob
+                - storage_unavailable
+                - stored_chain_invalid
+            message:
+              type: string
+              description: Human-readable details; not stable. Generic for 5xx.
+            index:
+              type: integer
+              minimum: 0
+              description: Position (0-based) of the offending record in the submitted batch.
+            sequence:
+              type: integer
+              minimum: 0
+              description: Sequence number of the offending record, when it decoded.
+
+    # Per-response restrictions of Error.error.code (combined with Error by allOf).
+    DecodeErrorCodes:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [index]
+          properties:
+            code:
+              enum: [truncated, malformed, trailing_bytes]
+    ChainErrorCodes:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [index]
+          properties:
+            code:
+              enum:
+                - empty_chain
+                - device_mismatch
+                - wrong_genesis
+                - sequence_gap
+                - sequence_regression
+                - unknown_key
+                - revoked_key
+                - bad_signature
+                - prev_hash_mismatch
+                - timestamp_regression
+                - malformed
+    EquivocationCode:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [index, sequence]
+          properties:
+            code:
+              enum: [equivocation]
+    UnknownDeviceCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [unknown_device]
+    NotFoundDeviceOrNoRecordsCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [unknown_device, no_records]
+    NotFoundDeviceOrRecordCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [unknown_device, no_such_record]
+    NotFoundDeviceOrNoCheckpointCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [unknown_device, no_checkpoint]
+    NotFoundBundleCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [unknown_device, no_records, no_such_record]
+    RecordsMissingCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [records_missing]
+    CheckpointCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [checkpoint_invalid, checkpoint_mismatch]
+    BlobNotReferencedCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [blob_not_referenced]
+    InvalidHashCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [invalid_hash]
+    BlobTooLargeCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [blob_too_large]
+    ChunkCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [invalid_hash, chunk_out_of_range, blob_hash_mismatch]
+    NoSuchBlobCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [no_such_blob]
+    StorageUnavailableCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [storage_unavailable]
+    StoredChainInvalidCode:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [stored_chain_invalid]
+
+    RecordResult:
+      type: object
+      description: What happened to one record of the batch.
+      required: [sequence, record_hash, status]
+      additionalProperties: false
+      properties:
+        sequence:
+          type: integer
+          minimum: 0
+        record_hash:
+          $ref: '#/components/schemas/Hex32'
+        status:
+          type: string
+          enum: [stored, duplicate]
+          description: '`stored`: written by this request. `duplicate`: the identical record was already stored.'
+
+    BatchOutcome:
+      type: object
+      required: [results, stored, duplicates, head]
+      additionalProperties: false
+      properties:
+        results:
+          type: array
+          description: One entry per record, in batch order.
+          minItems: 1
+          items:
+            $ref: '#/components/schemas/RecordResult'
+        stored:
+          type: integer
+          minimum: 0
+          description: Records written by this request.
+        duplicates:
+          type: integer
+          minimum: 0
+          description: Records that were already stored.
+        head:
+          $ref: '#/components/schemas/Head'
+
+    Head:
+      type: object
+      required: [sequence, record_hash, records]
+      additionalProperties: false
+      properties:
+        sequence:
+          type: integer
+          minimum: 0
+          description: Sequence of the last stored record.
+        record_hash:
+          $ref: '#/components/schemas/Hex32'
+        records:
+          type: integer
+          minimum: 1
+          description: Number of stored records (= sequence + 1).
+
+    Receipt:
+      type: object
+      required: [device_id, size, root, checkpoint, cloud_public_key, cloud_name]
+      additionalProperties: false
+      properties:
+        device_id:
+          type: string
+        size:
+          type: integer
+          minimum: 1
+          description: Tree size (records covered).
+        root:
+          $ref: '#/components/schemas/Hex32'
+        checkpoint:
+          type: string
+          description: The stored signed note, with the device's signature line(s) and the cloud's.
+        cloud_public_key:
+          $ref: '#/components/schemas/Hex32'
+        cloud_name:
+          type: string
+          description: Key name of the cloud's signature line (config `cloud_name`).
+
+    InclusionProof:
+      type: object
+      required: [device_id, sequence, tree_size, record_hash, leaf_hash, proof, root]
+      additionalProperties: false
+      properties:
+        device_id:
+          type: string
+        sequence:
+          type: integer
+          minimum: 0
+          description: Record sequence = leaf index.
+        tree_size:
+          type: integer
+          minimum: 1
+        record_hash:
+          $ref: '#/components/schemas/Hex32'
+        leaf_hash:
+          $ref: '#/components/schemas/Hex32'
+        proof:
+          type: array
+          description: Sibling hashes, leaf to root (RFC 9162 PATH).
+          items:
+            $ref: '#/components/schemas/Hex32'
+        root:
+          $ref: '#/components/schemas/Hex32'
+
+    BlobStatus:
+      type: object
+      required: [hash, length, complete, received, missing_bytes]
+      additionalProperties: false
+      properties:
+        hash:
+          $ref: '#/components/schemas/Hex32'
+        length:
+          type: integer
+          minimum: 0
+          description: Length the referencing record states.
+        complete:
+          type: boolean
+          description: The whole blob is stored and verified.
+        received:
+          type: array
+          description: Byte ranges `[start, end)` received so far, sorted and merged; empty when complete.
+          items:
+            type: array
+            minItems: 2
+            maxItems: 2
+            items:
+              type: integer
+              minimum: 0
+        missing_bytes:
+          type: integer
+          minimum: 0
+
+    Health:
+      type: object
+      required: [status, uptime_s, version, store]
+      additionalProperties: false
+      properties:
+        status:
+          type: string
+          enum: [ok]
+        uptime_s:
+          type: integer
+          minimum: 0
+        version:
+          type: string
+          description: The eds-cloud package version.
+        store:
+          type: string
+          enum: [local, s3]
+
+    Ready:
+      type: object
+      required: [status]
+      additionalProperties: false
+      properties:
+        status:
+          type: string
+          enum: [ready]
