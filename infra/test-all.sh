@@ -13,6 +13,9 @@ step "toolchain"
 cargo --version
 rustc --version
 
+step "services the tests use (moto S3+SQS, Mosquitto) on 127.0.0.1: install and start if missing"
+bash infra/services.sh start
+
 step "format"
 cargo fmt --all -- --check
 
