@@ -154,12 +154,21 @@ impl Gate {
             ));
         }
         self.metrics.add("eds_blob_chunk_bytes_total", len);
-        if self.store.exists(&layout::blob(hash)).await? {
-            return self.blob_status(hash).await;
-        }
+        let complete = || BlobStatus {
+            hash: hex::encode(hash),
+            length,
+            complete: true,
+            received: vec![],
+            missing_bytes: 0,
+        };
         if offset == 0 && len == length {
+            // The whole blob in one request: verify and store it (create-if-absent, so a blob
+            // stored before is left as it is).
             self.finish_blob(hash, chunk, &[]).await?;
-            return self.blob_status(hash).await;
+            return Ok(complete());
+        }
+        if self.store.exists(&layout::blob(hash)).await? {
+            return Ok(complete());
         }
         self.store
             .put_if_absent(

@@ -10,9 +10,11 @@
 //! - [`api`]: the axum router; [`server`]: wiring and `serve`.
 //! - [`layout`]: object key layout; [`store`]: S3 Object Lock and local WORM backends.
 //! - [`flags`]: durable outbox, MQTT and SQS sinks; [`metrics`]: Prometheus text.
+//! - [`bench`]: `eds-cloud bench ingest`.
 #![forbid(unsafe_code)]
 
 pub mod api;
+pub mod bench;
 pub mod blobs;
 pub mod config;
 pub mod export;

@@ -29,6 +29,33 @@ enum Command {
         #[arg(long)]
         listen: Option<std::net::SocketAddr>,
     },
+    /// Benchmarks (results in docs/benchmarks.md).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Records/s accepted end to end over HTTP, beside the raw write rate of the same store.
+    Ingest {
+        /// Records to ingest.
+        #[arg(long, default_value_t = 5000)]
+        records: usize,
+        /// Records per batch.
+        #[arg(long, default_value_t = 500)]
+        batch: usize,
+        /// Bytes of a blob attached to every record (0 = none).
+        #[arg(long, default_value_t = 0)]
+        blob_bytes: usize,
+        /// S3 endpoint (moto, MinIO) to use instead of a local WORM directory.
+        #[arg(long)]
+        s3_endpoint: Option<String>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -55,6 +82,49 @@ fn main() -> ExitCode {
                     c.listen = l;
                 }
                 eds_cloud::server::serve(c).await
+            }
+            Command::Bench {
+                what:
+                    BenchCommand::Ingest {
+                        records,
+                        batch,
+                        blob_bytes,
+                        s3_endpoint,
+                        json,
+                    },
+            } => {
+                let tmp = tempfile::tempdir()?;
+                let store = match &s3_endpoint {
+                    Some(e) => {
+                        // A local S3 server takes any credentials; never fall through to the
+                        // instance-metadata lookup of the default chain.
+                        for (k, v) in [("AWS_ACCESS_KEY_ID", "bench"), ("AWS_SECRET_ACCESS_KEY", "bench")] {
+                            if std::env::var_os(k).is_none() {
+                                std::env::set_var(k, v);
+                            }
+                        }
+                        eds_cloud::config::StoreConfig::S3(eds_cloud::bench::s3_bench_config(e))
+                    }
+                    None => eds_cloud::config::StoreConfig::Local {
+                        dir: tmp.path().join("store"),
+                    },
+                };
+                let r = eds_cloud::bench::run(&eds_cloud::bench::IngestBench {
+                    records,
+                    batch: batch.max(1),
+                    blob_bytes,
+                    store,
+                })
+                .await?;
+                if json {
+                    println!("{}", serde_json::to_string(&r)?);
+                } else {
+                    println!(
+                        "ingest {} store, {} records, {} B blob each: {:.0} records/s end to end; raw store writes {:.0} records/s; ratio {:.2}",
+                        r.store, r.records, r.blob_bytes, r.ingest_records_per_s, r.raw_store_records_per_s, r.ratio
+                    );
+                }
+                Ok(())
             }
         }
     });
