@@ -22,7 +22,8 @@ info:
     The request `Content-Type` is not checked by any route; the media types below are the
     ones clients should send.
   license:
-    name: See the repository
+    name: Apache-2.0
+    url: https://www.apache.org/licenses/LICENSE-2.0
 servers:
   - url: http://127.0.0.1:8080
     description: the default `listen` address

@@ -12,19 +12,26 @@
 #    chain made with `eds ledger append` (two blobs, a flag), its countersigned checkpoint,
 #    and one of the two blobs uploaded. The blob hashes are the `examples` of the `hash`
 #    parameter in docs/openapi.yaml (checked below), `demo-01` the example of `device`.
-# 5. Runs `schemathesis run docs/openapi.yaml --url http://127.0.0.1:PORT` with the checks
-#    not_a_server_error, status_code_conformance, content_type_conformance,
-#    response_headers_conformance and response_schema_conformance, at most
-#    EDS_ST_MAX_EXAMPLES (30) cases per operation and phase, under a hard limit of
-#    EDS_ST_TIME_LIMIT (600) seconds.
-# 6. Stops the server by its PID (trap, on every exit) and removes the temp dir.
+# 5. Runs `schemathesis run docs/openapi.yaml --url http://127.0.0.1:PORT` (phases examples,
+#    coverage, fuzzing; stateful has no links to follow) with the checks not_a_server_error,
+#    status_code_conformance, content_type_conformance, response_headers_conformance and
+#    response_schema_conformance, at most EDS_ST_MAX_EXAMPLES (30) cases per operation and
+#    phase, under a hard limit of EDS_ST_TIME_LIMIT (600) seconds. A generated config gives
+#    the `device` and `hash` path parameters the seeded values 60 % of the time, and a hooks
+#    module generates the record-stream and checkpoint bodies Schemathesis cannot make itself.
+#    Afterwards it prints the server's request counts by route and status (what was reached),
+#    and fails when the server died or logged a panic.
+# 6. Stops Schemathesis and the server by their PIDs (trap, on every exit, signals included)
+#    and removes the temp dir.
 #
 # Exit status: 0 when every check passed; non-zero otherwise (Schemathesis' own status, 124
-# for the time limit, or 1 when the set-up failed). Server log and a JUnit report are printed
-# / kept in $EDS_ST_KEEP (when set) for a failed run.
+# when the time limit was hit, 1 when the set-up failed or the server crashed). On failure the
+# end of the server log is printed, and with EDS_ST_KEEP set the log and the JUnit report are
+# copied there.
 #
 # Environment: EDS_ST_MAX_EXAMPLES, EDS_ST_TIME_LIMIT, EDS_ST_SEED (reproduce a run),
-# EDS_ST_KEEP (a folder to copy the server log and the report to).
+# EDS_ST_KEEP (a folder to copy the server log and the report to), EDS_ST_NO_BUILD=1 with
+# EDS_ST_BIN_DIR (use already built eds-cloud and eds from that folder; default target/debug).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$(pwd)
@@ -41,10 +48,14 @@ die() {
   exit 1
 }
 
-log "building eds-cloud and eds"
-cargo build --bins -p eds-cloud -p eds-edge
-cloud_bin="$root/target/debug/eds-cloud"
-eds_bin="$root/target/debug/eds"
+bin_dir=${EDS_ST_BIN_DIR:-$root/target/debug}
+if [ -z "${EDS_ST_NO_BUILD:-}" ]; then
+  log "building eds-cloud and eds"
+  cargo build --bins -p eds-cloud -p eds-edge
+fi
+cloud_bin="$bin_dir/eds-cloud"
+eds_bin="$bin_dir/eds"
+[ -x "$cloud_bin" ] && [ -x "$eds_bin" ] || die "missing $cloud_bin or $eds_bin"
 
 if ! python3 -c 'import schemathesis' 2>/dev/null; then
   log "installing schemathesis==$ST_VERSION"
@@ -60,8 +71,13 @@ log "schemathesis $installed"
 
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/eds-schemathesis.XXXXXX")
 server_pid=""
+st_pid=""
 cleanup() {
   local rc=$?
+  if [ -n "$st_pid" ] && kill -0 "$st_pid" 2>/dev/null; then
+    kill -TERM "$st_pid" 2>/dev/null || true
+    wait "$st_pid" 2>/dev/null || true
+  fi
   if [ -n "$server_pid" ] && kill -0 "$server_pid" 2>/dev/null; then
     kill "$server_pid" 2>/dev/null || true
     for _ in $(seq 50); do
@@ -173,7 +189,99 @@ cmp -s "$tmp/last-response" "$tmp/fixtures/mission.json" || die "blob content re
 log "seeded $device: 3 records, a countersigned checkpoint, blob $stored_blob stored, blob $pending_blob pending"
 
 # --- schemathesis --------------------------------------------------------------------------
+# Generated path values are, with probability 0.6, the seeded device and blobs (so requests
+# reach the verification logic), otherwise whatever the schema allows.
+cat >"$tmp/schemathesis.toml" <<EOF
+[dictionaries.devices]
+values = ["$device"]
+
+[dictionaries.blobs]
+values = ["$stored_blob", "$pending_blob"]
+
+[parameters]
+"path.device" = { dictionary = "devices", probability = 0.6 }
+"path.hash" = { dictionary = "blobs", probability = 0.6 }
+EOF
+# Request bodies of the two media types Schemathesis cannot generate by itself: record streams
+# (random bytes, framed random records, the seeded chain re-sent, seeded records with one bit
+# flipped) and checkpoints (random text, the seeded checkpoint, edited copies of it).
+cp "$tmp/bundle/records.bin" "$tmp/seed-records.bin"
+cp "$tmp/bundle/checkpoint.txt" "$tmp/seed-checkpoint.txt"
+cat >"$tmp/eds_hooks.py" <<'PYEOF'
+import os
+import struct
+
+import schemathesis
+from hypothesis import strategies as st
+
+_dir = os.path.dirname(os.path.abspath(__file__))
+with open(os.path.join(_dir, "seed-records.bin"), "rb") as f:
+    SEED = f.read()
+with open(os.path.join(_dir, "seed-checkpoint.txt"), encoding="utf-8") as f:
+    CHECKPOINT = f.read()
+MAGIC = b"EDSRECS1"
+
+
+def _frames(stream):
+    out, i = [], len(MAGIC)
+    while i + 4 <= len(stream):
+        (n,) = struct.unpack(">I", stream[i : i + 4])
+        out.append(stream[i + 4 : i + 4 + n])
+        i += 4 + n
+    return out
+
+
+FRAMES = _frames(SEED)
+
+
+def _stream(records):
+    return MAGIC + b"".join(struct.pack(">I", len(r)) + r for r in records)
+
+
+def _flip(record, position, bit):
+    b = bytearray(record)
+    b[position % len(b)] ^= 1 << bit
+    return bytes(b)
+
+
+records = st.one_of(
+    st.binary(max_size=256),
+    st.binary(max_size=256).map(lambda b: MAGIC + b),
+    st.lists(st.binary(max_size=300), max_size=4).map(_stream),
+    st.sampled_from([SEED, _stream(FRAMES[1:]), _stream(FRAMES[:1]), _stream(FRAMES[2:] + FRAMES[:1])]),
+    st.builds(
+        lambda i, pos, bit: _stream([_flip(FRAMES[i], pos, bit)]),
+        st.integers(0, len(FRAMES) - 1),
+        st.integers(0, 1 << 16),
+        st.integers(0, 7),
+    ),
+)
+
+_LINES = CHECKPOINT.split("\n")
+checkpoints = st.one_of(
+    st.text(max_size=300),
+    st.just(CHECKPOINT),
+    st.sampled_from(
+        [
+            CHECKPOINT.replace("\n3\n", "\n2\n", 1),
+            CHECKPOINT.replace("\n3\n", "\n4\n", 1),
+            CHECKPOINT.replace("\n3\n", "\n0\n", 1),
+            CHECKPOINT.replace("edgesentry/device/", "edgesentry/devices/"),
+            "\n".join(_LINES[:4]) + "\n",
+        ]
+    ),
+    st.builds(
+        lambda i, c: CHECKPOINT[:i] + c + CHECKPOINT[i + 1 :],
+        st.integers(0, len(CHECKPOINT) - 1),
+        st.characters(),
+    ),
+)
+
+schemathesis.openapi.media_type("application/vnd.edgesentry.records", records)
+schemathesis.openapi.media_type("text/plain", checkpoints)
+PYEOF
 st_args=(
+  --config-file "$tmp/schemathesis.toml"
   run "$root/docs/openapi.yaml"
   --url "$base"
   --checks not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance
@@ -190,10 +298,22 @@ if [ -n "${EDS_ST_SEED:-}" ]; then
   st_args+=(--seed "$EDS_ST_SEED")
 fi
 log "schemathesis ${st_args[*]}"
+# In the background and waited for, so that a signal to this script is handled at once (the
+# trap then stops Schemathesis and the server).
+(cd "$tmp" && exec env PYTHONPATH="$tmp${PYTHONPATH:+:$PYTHONPATH}" SCHEMATHESIS_HOOKS=eds_hooks \
+  timeout --signal=TERM --kill-after=30 "$time_limit" schemathesis "${st_args[@]}") &
+st_pid=$!
 set +e
-(cd "$tmp" && timeout --signal=INT --kill-after=30 "$time_limit" schemathesis "${st_args[@]}")
+wait "$st_pid"
 st_rc=$?
 set -e
+st_pid=""
+# What the run exercised, from the server's own request counter (route, method, status).
+if curl -fsS -o "$tmp/metrics.txt" "$base/metrics" 2>/dev/null; then
+  log "responses by route and status (eds_http_requests_total, seeding included; 405s of the method probes left out):"
+  sed -n '/status="405"/d; s/^eds_http_requests_total{method="\([A-Z]*\)",route="\([^"]*\)",status="\([0-9]*\)"} \([0-9]*\)$/  \1 \2 \3: \4/p' \
+    "$tmp/metrics.txt" >&2
+fi
 if [ "$st_rc" = 124 ]; then
   log "schemathesis did not finish within ${time_limit}s"
 fi
@@ -201,6 +321,11 @@ kill -0 "$server_pid" 2>/dev/null || {
   log "eds-cloud is no longer running (crashed during the run?)"
   [ "$st_rc" != 0 ] || st_rc=1
 }
+if grep -q 'panicked' "$tmp/server.log"; then
+  log "eds-cloud panicked during the run:"
+  grep -A3 'panicked' "$tmp/server.log" >&2 || true
+  [ "$st_rc" != 0 ] || st_rc=1
+fi
 if [ "$st_rc" = 0 ]; then
   log "passed"
 else

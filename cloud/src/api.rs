@@ -260,6 +260,7 @@ async fn readyz(State(s): State<AppState>) -> Response {
             tracing::warn!(error = %e, "store not ready");
             (
                 StatusCode::SERVICE_UNAVAILABLE,
+                [(header::RETRY_AFTER, "1")],
                 Json(serde_json::json!({"error": {"code": "storage_unavailable", "message": "the object store does not answer"}})),
             )
                 .into_response()
@@ -268,9 +269,9 @@ async fn readyz(State(s): State<AppState>) -> Response {
 }
 
 async fn metrics(State(s): State<AppState>) -> Response {
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        s.gate.metrics.render(),
-    )
-        .into_response()
+    let mut text = s.gate.metrics.render();
+    if let Some(outbox) = &s.gate.outbox {
+        outbox.metrics().render_prometheus(&mut text);
+    }
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
 }

@@ -242,6 +242,15 @@ impl Gate {
         Ok(map.entry(device.to_owned()).or_default().clone())
     }
 
+    /// Drops the cached state of a device; the next use re-reads the store.
+    pub(crate) fn invalidate(&self, device: &str) -> Result<(), GateError> {
+        let slot = self.slot(device)?;
+        if let Ok(mut guard) = slot.try_lock() {
+            *guard = None;
+        }
+        Ok(())
+    }
+
     /// Rebuilds a device's verifier state from the stored records.
     async fn load(&self, device: &str) -> Result<ChainVerifier, GateError> {
         let trust = self
@@ -306,7 +315,16 @@ impl Gate {
         if guard.is_none() {
             *guard = Some(self.load(device).await?);
         }
-        let result = self.submit_locked(device, body, &mut guard).await;
+        let mut result = self.submit_locked(device, body, &mut guard).await;
+        if matches!(&result, Err(GateError::Rejected(e)) if e.code() == "sequence_gap") {
+            // Another replica may have stored the next records in between (this replica's state
+            // is stale): if the store holds the next expected record, re-read it once.
+            let next = guard.as_ref().map_or(0, |v| v.next_sequence());
+            if self.store.exists(&layout::record(device, next)).await? {
+                *guard = Some(self.load(device).await?);
+                result = self.submit_locked(device, body, &mut guard).await;
+            }
+        }
         match &result {
             Ok(o) => {
                 self.metrics
@@ -344,11 +362,19 @@ impl Gate {
         };
         let mut plan: Vec<(u64, Hash, bool, Record)> = Vec::with_capacity(frames.len());
         for (index, bytes) in frames.iter().enumerate() {
-            let (record, _) = Record::decode(bytes).map_err(|e| GateError::Malformed {
-                code: e.code(),
-                index,
-                message: e.to_string(),
-            })?;
+            let (record, _) = match Record::decode(bytes) {
+                Ok(r) => r,
+                Err(e) => {
+                    // A bad signature earlier in the batch is reported first.
+                    next.flush()
+                        .map_err(|e| GateError::Rejected(Box::new(to_batch(e, &pushed_at))))?;
+                    return Err(GateError::Malformed {
+                        code: e.code(),
+                        index,
+                        message: e.to_string(),
+                    });
+                }
+            };
             let seq = record.body.sequence;
             if record.body.device_id.as_str() != device {
                 return Err(GateError::Rejected(Box::new(ChainError {
@@ -369,9 +395,23 @@ impl Gate {
             match next.push(bytes, &NoBlobs) {
                 Ok(()) => plan.push((seq, hash, true, record)),
                 Err(e) if e.failure.code() == "equivocation" => {
-                    let stored = next.record_hashes()[seq as usize];
+                    let first = next.record_hashes()[seq as usize];
+                    if seq >= current.next_sequence() {
+                        // Both versions arrived in this batch and neither is stored: keep the
+                        // first one as evidence too.
+                        if let Some(b) = frames.iter().find(|b| record_hash(b) == first) {
+                            let key = layout::equivocation(device, seq, &first);
+                            self.store
+                                .put_if_absent(
+                                    &key,
+                                    Bytes::copy_from_slice(b),
+                                    ObjectClass::Evidence,
+                                )
+                                .await?;
+                        }
+                    }
                     return Err(self
-                        .equivocation(device, index, seq, stored, hash, bytes)
+                        .equivocation(device, index, seq, first, hash, bytes)
                         .await);
                 }
                 Err(e) => return Err(GateError::Rejected(Box::new(to_batch(e, &pushed_at)))),

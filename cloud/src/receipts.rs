@@ -79,6 +79,14 @@ impl Gate {
                 format!("origin {:?} is not {origin:?}", cp.origin()),
             ));
         }
+        let mut hashes = hashes;
+        if cp.size() > hashes.len() as u64 {
+            // This replica's state may be stale: re-read the store once.
+            self.invalidate(device)?;
+            hashes = self
+                .with_state(device, |v| v.record_hashes().to_vec())
+                .await?;
+        }
         let n = hashes.len() as u64;
         if cp.size() > n {
             return Err(cp_err(
@@ -109,9 +117,14 @@ impl Gate {
                 ),
             ));
         }
+        let key = layout::checkpoint(device, cp.size());
+        if let Some(stored) = self.store.get(&key).await? {
+            // Already countersigned (a re-sent checkpoint or receipt): answer with the stored one.
+            let text = String::from_utf8_lossy(&stored).into_owned();
+            return Ok(self.receipt(device, cp.size(), root, text));
+        }
         let cosigned = add_signature(signed, &self.cloud_name, &self.cloud_key)
             .map_err(|e| cp_err("checkpoint_invalid", e.to_string()))?;
-        let key = layout::checkpoint(device, cp.size());
         self.store
             .put_if_absent(&key, Bytes::from(cosigned.clone()), ObjectClass::Evidence)
             .await?;
@@ -122,14 +135,18 @@ impl Gate {
             .await?
             .map(|b| String::from_utf8_lossy(&b).into_owned());
         self.metrics.inc("eds_checkpoints_countersigned_total");
-        Ok(Receipt {
+        Ok(self.receipt(device, cp.size(), root, stored.unwrap_or(cosigned)))
+    }
+
+    fn receipt(&self, device: &str, size: u64, root: [u8; 32], checkpoint: String) -> Receipt {
+        Receipt {
             device_id: device.to_owned(),
-            size: cp.size(),
+            size,
             root: hex::encode(root),
-            checkpoint: stored.unwrap_or(cosigned),
+            checkpoint,
             cloud_public_key: hex::encode(self.cloud_key.verifying_key().as_bytes()),
             cloud_name: self.cloud_name.clone(),
-        })
+        }
     }
 
     /// The latest stored countersigned checkpoint with size at most `max_size`.

@@ -69,6 +69,11 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
     if registry.is_empty() {
         tracing::warn!("no device is registered: every submission will be refused");
     }
+    anyhow::ensure!(
+        eds_proto::note::is_valid_key_name(&config.cloud_name),
+        "cloud_name {:?} is not a valid signed-note key name (no spaces, no '+')",
+        config.cloud_name
+    );
     let cloud_key = load_or_create_key(&config.cloud_key)?;
     let metrics = Arc::new(Metrics::default());
     let sinks = sinks_from_config(&config.flags).await;

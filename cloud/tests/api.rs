@@ -418,3 +418,73 @@ async fn rejections_have_stable_codes_and_write_nothing() {
     assert_eq!((s, err_code(&v)), (StatusCode::NOT_FOUND, "no_such_record"));
     d.records.truncate(3);
 }
+
+/// Two replicas over one store: a replica whose cached state is stale accepts the next records
+/// after re-reading the store; a fork inside one batch keeps both versions as evidence; a
+/// re-sent checkpoint (or the receipt itself) gets the stored receipt back.
+#[tokio::test(flavor = "multi_thread")]
+async fn replicas_share_the_store_and_receipts_are_idempotent() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = five_records();
+    let a = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let b = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let post = "/v1/devices/robot-7/records";
+    let (s, _) = json(&b, "POST", post, batch(&d, 0..1)).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, _) = json(&a, "POST", post, batch(&d, 0..3)).await;
+    assert_eq!(s, StatusCode::OK);
+    // b still believes the head is 0; the next batch continues a's head.
+    let (s, v) = json(&b, "POST", post, batch(&d, 3..5)).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["head"]["sequence"], 4);
+
+    let (s, r1) = json(
+        &a,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{r1}");
+    let (s, r2) = json(
+        &b,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{r2}");
+    assert_eq!(r1["checkpoint"], r2["checkpoint"]);
+    let receipt = r1["checkpoint"].as_str().unwrap().as_bytes().to_vec();
+    let (s, r3) = json(&a, "POST", "/v1/devices/robot-7/checkpoints", receipt).await;
+    assert_eq!(s, StatusCode::OK, "{r3}");
+    assert_eq!(r3["checkpoint"], r1["checkpoint"]);
+
+    // A fork inside one batch on a fresh device: both versions are kept.
+    let dir2 = tempfile::tempdir().unwrap();
+    let mut e = Device::new("robot-7", 7);
+    let first = e.append(RecordKind::Note, &[], b"one");
+    let mut other = first.record.body.clone();
+    other.payload = b"two".to_vec();
+    let second = eds_shared::sign::sign_record(other, &e.key).unwrap();
+    let gate = local_gate(dir2.path(), &[e.registry_entry("active")]);
+    let store = gate.store().clone();
+    let app = router(gate);
+    let (s, v) = json(
+        &app,
+        "POST",
+        post,
+        stream_of([first.bytes.as_slice(), second.bytes.as_slice()]),
+    )
+    .await;
+    assert_eq!((s, err_code(&v)), (StatusCode::CONFLICT, "equivocation"));
+    assert_eq!(
+        store
+            .list("equivocations/robot-7/", None, 10)
+            .await
+            .unwrap()
+            .len(),
+        2
+    );
+    assert!(store.list("records/", None, 10).await.unwrap().is_empty());
+}
