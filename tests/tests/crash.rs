@@ -155,9 +155,16 @@ fn sigkill_never_loses_an_acknowledged_record() {
         }
         std::thread::sleep(Duration::from_millis(rng.below(120)));
         if let Ok(Some(status)) = child.try_wait() {
+            let stderr = stderr_of(&mut child);
+            // The one benign way to exit early: the previous (killed) process's sled lock not
+            // yet released under load. Anything else is a failure.
+            if stderr.contains("lock") && got.is_empty() {
+                eprintln!("round {round}: stress could not take the ledger lock yet ({status}): {stderr}; retrying");
+                reader.join().expect("reader thread");
+                continue;
+            }
             panic!(
-                "round {round}: eds ledger stress exited by itself ({status}); stderr: {}",
-                stderr_of(&mut child)
+                "round {round}: eds ledger stress exited by itself ({status}); stderr: {stderr}"
             );
         }
         child.kill().expect("SIGKILL");
