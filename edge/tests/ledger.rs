@@ -309,7 +309,7 @@ fn records(dir: &Path, n: u64) -> SigningKey {
     key
 }
 
-/// Opens the store with sled directly, runs `f` on the trees, flushes.
+/// Opens the store with sled directly, runs `f` on the `records` and `meta` trees, flushes.
 fn tamper(dir: &Path, f: impl FnOnce(&sled::Tree, &sled::Tree)) {
     // sled may need a moment to release the lock of the handle dropped just before.
     let mut tries = 0;
@@ -326,9 +326,15 @@ fn tamper(dir: &Path, f: impl FnOnce(&sled::Tree, &sled::Tree)) {
     };
     f(
         &db.open_tree("records").unwrap(),
-        &db.open_tree("blobs").unwrap(),
+        &db.open_tree("meta").unwrap(),
     );
     db.flush().unwrap();
+}
+
+/// Where the ledger in `dir` keeps the blob with hash `hash`.
+fn blob_file(dir: &Path, hash: &[u8; 32]) -> std::path::PathBuf {
+    let hex = hex::encode(hash);
+    dir.join("objects").join(&hex[..2]).join(hex)
 }
 
 #[test]
@@ -397,9 +403,7 @@ fn tampering_inside_the_chain_is_detected_by_verify() {
 
     let dir = tempfile::tempdir().unwrap();
     let key = records(dir.path(), 3);
-    tamper(dir.path(), |_, blobs| {
-        blobs.insert(blob_hash(&[1u8; 64]), vec![9u8; 64]).unwrap();
-    });
+    std::fs::write(blob_file(dir.path(), &blob_hash(&[1u8; 64])), [9u8; 64]).unwrap();
     let l = Ledger::open(dir.path()).unwrap();
     assert_eq!(
         l.verify(&trust(&key)).unwrap_err().code(),
@@ -424,4 +428,300 @@ fn empty_ledger_and_missing_directory() {
     );
     drop(l);
     assert!(Ledger::open_existing(dir.path()).is_ok());
+}
+
+#[test]
+fn blobs_are_files_outside_sled() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = generate();
+    let l = Ledger::open(dir.path()).unwrap();
+    let content = vec![0xabu8; 300_000];
+    let h = blob_hash(&content);
+    l.append(
+        &key,
+        note(0).with_blob("points.json", "application/json", content.clone()),
+    )
+    .unwrap();
+    assert_eq!(l.blob_path(&h), blob_file(dir.path(), &h));
+    assert_eq!(std::fs::read(blob_file(dir.path(), &h)).unwrap(), content);
+    drop(l);
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.blob(&h).unwrap().unwrap().as_ref(), &content[..]);
+    l.verify(&trust(&key)).unwrap();
+}
+
+#[test]
+fn blob_files_without_a_committed_record_are_tolerated() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = records(dir.path(), 2);
+    // A crash after the blob phase of an append, before its record: a complete file nobody
+    // names, and an incomplete one (new files are written in place).
+    let orphan = b"orphan blob".to_vec();
+    let torn = vec![7u8; 10_000];
+    for (content, stored) in [(&orphan, &orphan[..]), (&torn, &torn[..4096])] {
+        let path = blob_file(dir.path(), &blob_hash(content));
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, stored).unwrap();
+    }
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.len().unwrap(), 2);
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 2);
+    // Appending the same contents reuses the complete file and replaces the torn one.
+    l.append(
+        &key,
+        note(2)
+            .with_blob("a.bin", "application/octet-stream", orphan.clone())
+            .with_blob("b.bin", "application/octet-stream", torn.clone()),
+    )
+    .unwrap();
+    assert_eq!(
+        l.blob(&blob_hash(&torn)).unwrap().unwrap().as_ref(),
+        &torn[..]
+    );
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 3);
+    let out = dir.path().join("bundle");
+    assert_eq!(l.export(&out).unwrap().blobs, 4);
+    let report = eds_shared::bundle::verify_bundle(&out, &trust(&key)).unwrap();
+    assert!(report.valid, "{:?}", report.failure);
+    drop(l);
+    assert_eq!(Ledger::open(dir.path()).unwrap().len().unwrap(), 3);
+}
+
+#[test]
+fn torn_or_corrupted_last_record_is_detected_on_open() {
+    type Damage = fn(&mut Vec<u8>);
+    let cases: [(&str, Damage); 4] = [
+        ("cut in half", |v| v.truncate(v.len() / 2)),
+        ("zeroed", |v| v.iter_mut().for_each(|b| *b = 0)),
+        ("last byte dropped", |v| {
+            v.pop();
+        }),
+        ("a byte of the body flipped", |v| v[20] ^= 0x40),
+    ];
+    for (what, damage) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        records(dir.path(), 4);
+        tamper(dir.path(), |records, _| {
+            let mut v = records.get(3u64.to_be_bytes()).unwrap().unwrap().to_vec();
+            damage(&mut v);
+            records.insert(3u64.to_be_bytes(), v).unwrap();
+        });
+        let err = Ledger::open(dir.path()).unwrap_err();
+        assert!(
+            matches!(err, LedgerError::Corrupt { sequence: 3, .. }),
+            "{what}: {err}"
+        );
+        let text = err.to_string();
+        assert!(text.contains("at sequence 3"), "{what}: {text}");
+        assert!(err.is_verification_failure(), "{what}");
+        // `eds ledger verify` reports it as invalid (exit 1), naming the sequence.
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_eds"))
+            .args(["ledger", "verify", "--db"])
+            .arg(dir.path())
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert_eq!(o.status.code(), Some(1), "{what}: {stdout}");
+        assert!(
+            stdout.starts_with("invalid: corrupt_store: ") && stdout.contains("sequence 3"),
+            "{what}: {stdout}"
+        );
+    }
+}
+
+#[test]
+fn missing_blob_of_the_last_record_is_detected_on_open() {
+    let dir = tempfile::tempdir().unwrap();
+    records(dir.path(), 3);
+    std::fs::remove_file(blob_file(dir.path(), &blob_hash(&[2u8; 64]))).unwrap();
+    let err = Ledger::open(dir.path()).unwrap_err();
+    assert!(
+        matches!(err, LedgerError::Corrupt { sequence: 2, .. }),
+        "{err}"
+    );
+    assert!(err.to_string().contains("missing"), "{err}");
+}
+
+#[test]
+fn a_lagging_checkpoint_is_valid_and_replaced_by_the_next_append() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = records(dir.path(), 2);
+    let mut old_tip = None;
+    tamper(dir.path(), |_, meta| {
+        old_tip = meta.get("tip").unwrap().map(|v| v.to_vec());
+    });
+    {
+        let l = Ledger::open(dir.path()).unwrap();
+        l.append_batch(&key, (2..5).map(note).collect()).unwrap();
+    }
+    // A crash after the records of the last append but before its tip.
+    tamper(dir.path(), |_, meta| {
+        meta.insert("tip", old_tip.unwrap()).unwrap();
+    });
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.len().unwrap(), 5);
+    let origin = "edgesentry/device/robot-7";
+    let v = NoteVerifier::new(origin, key.verifying_key()).unwrap();
+    let cp =
+        verify_checkpoint(&l.checkpoint().unwrap().unwrap(), std::slice::from_ref(&v)).unwrap();
+    assert_eq!(cp.size(), 2);
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 5);
+    let out = dir.path().join("bundle");
+    l.export(&out).unwrap();
+    let report = eds_shared::bundle::verify_bundle(&out, &trust(&key)).unwrap();
+    assert!(report.valid, "{:?}", report.failure);
+    assert_eq!(report.checkpoint_size, Some(2));
+    // The Merkle frontier was caught up on open: the next checkpoint covers everything.
+    l.append(&key, note(5)).unwrap();
+    let cp = verify_checkpoint(&l.checkpoint().unwrap().unwrap(), &[v]).unwrap();
+    assert_eq!(cp.size(), 6);
+    assert_eq!(*cp.root_hash(), l.merkle_root().unwrap());
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 6);
+}
+
+#[test]
+fn a_checkpoint_ahead_of_the_records_is_detected_on_open() {
+    let dir = tempfile::tempdir().unwrap();
+    records(dir.path(), 5);
+    // Records 3 and 4 lost, their checkpoint kept: the records tree is behind what was
+    // acknowledged.
+    tamper(dir.path(), |records, _| {
+        records.remove(4u64.to_be_bytes()).unwrap();
+        records.remove(3u64.to_be_bytes()).unwrap();
+    });
+    let err = Ledger::open(dir.path()).unwrap_err();
+    assert!(
+        matches!(err, LedgerError::Corrupt { sequence: 3, .. }),
+        "{err}"
+    );
+    assert!(
+        err.to_string().contains("checkpoint covers 5 records"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_key_written_for_a_rotation_that_never_committed_is_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = records(dir.path(), 2);
+    let pending = generate();
+    // A crash after the `keys` entry of a rotation, before its record.
+    tamper(dir.path(), |_, meta| {
+        let mut keys = meta.get("keys").unwrap().unwrap().to_vec();
+        keys.extend_from_slice(pending.verifying_key().as_bytes());
+        meta.insert("keys", keys).unwrap();
+    });
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.public_keys().unwrap(), vec![key.verifying_key()]);
+    assert_eq!(l.active_key().unwrap(), Some(key.verifying_key()));
+    assert_eq!(l.append(&pending, note(2)).unwrap_err().code(), "wrong_key");
+    l.rotate_key(&key, &pending.verifying_key(), dev()).unwrap();
+    l.append(&pending, note(3)).unwrap();
+    drop(l);
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(
+        l.public_keys().unwrap(),
+        vec![key.verifying_key(), pending.verifying_key()]
+    );
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 4);
+}
+
+#[test]
+fn first_records_without_a_checkpoint_reopen_and_verify() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = records(dir.path(), 3);
+    // A crash after the first append's records, before its tip (nothing was acknowledged).
+    tamper(dir.path(), |_, meta| {
+        meta.remove("tip").unwrap();
+    });
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.len().unwrap(), 3);
+    assert!(l.checkpoint().unwrap().is_none());
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 3);
+    let err = l.export(&dir.path().join("bundle")).unwrap_err();
+    assert_eq!(err.code(), "checkpoint", "{err}");
+    l.append(&key, note(3)).unwrap();
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 4);
+    l.export(&dir.path().join("bundle")).unwrap();
+}
+
+#[test]
+fn a_version_1_store_is_refused_with_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    {
+        let db = sled::open(dir.path()).unwrap();
+        let meta = db.open_tree("meta").unwrap();
+        meta.insert("format", &b"edgesentry-ledger/1"[..]).unwrap();
+        db.flush().unwrap();
+    }
+    let err = loop {
+        match Ledger::open(dir.path()) {
+            Err(e) if e.code() == "storage" => {
+                std::thread::sleep(std::time::Duration::from_millis(5))
+            }
+            other => break other.unwrap_err(),
+        }
+    };
+    assert_eq!(err.code(), "bad_meta", "{err}");
+    assert!(err.to_string().contains("edgesentry-ledger/2"), "{err}");
+}
+
+#[test]
+fn durable_len_follows_acknowledged_appends_and_sync_covers_receipts() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = generate();
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.durable_len().unwrap(), 0);
+    l.append(&key, note(0)).unwrap();
+    l.append_batch(&key, (1..4).map(note).collect()).unwrap();
+    assert_eq!(l.durable_len().unwrap(), 4);
+    let flushes = l.flush_count();
+    l.receipts()
+        .insert(4u64.to_be_bytes(), &b"receipt"[..])
+        .unwrap();
+    l.sync().unwrap();
+    assert_eq!(l.flush_count(), flushes + 1);
+    drop(l);
+    let l = Ledger::open(dir.path()).unwrap();
+    assert_eq!(l.durable_len().unwrap(), 4);
+    assert_eq!(
+        l.receipts()
+            .get(4u64.to_be_bytes())
+            .unwrap()
+            .unwrap()
+            .as_ref(),
+        b"receipt"
+    );
+}
+
+#[test]
+fn concurrent_appends_with_blobs_share_files_and_verify() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = generate();
+    let l = Ledger::open(dir.path()).unwrap();
+    let shared = vec![0x42u8; 50_000];
+    std::thread::scope(|s| {
+        for t in 0..4u64 {
+            let (l, key, shared) = (&l, &key, &shared);
+            s.spawn(move || {
+                for i in 0..15u64 {
+                    let e = note(100 * t + i)
+                        .with_blob(
+                            "own.bin",
+                            "application/octet-stream",
+                            vec![t as u8; 1000 + i as usize],
+                        )
+                        .with_blob("shared.bin", "application/octet-stream", shared.clone());
+                    l.append(key, e).unwrap();
+                }
+            });
+        }
+    });
+    assert_eq!(l.len().unwrap(), 60);
+    assert_eq!(l.durable_len().unwrap(), 60);
+    assert_eq!(l.verify(&trust(&key)).unwrap().len(), 60);
+    assert_eq!(
+        l.blob(&blob_hash(&shared)).unwrap().unwrap().as_ref(),
+        &shared[..]
+    );
 }

@@ -2,7 +2,10 @@
 //! restarted on the same store, alternating single appends and batches (group commit). Every
 //! `(sequence, hash)` it acknowledged before a kill must survive with exactly that hash, the store
 //! must reopen every time (a torn tail would make the next `stress` fail), and at the end the
-//! chain must verify through the library and through `eds ledger verify`.
+//! chain must verify through the library and through `eds ledger verify`, and an exported
+//! bundle must verify with a checkpoint covering every acknowledged record. Kills land in every
+//! phase of an append, including while blob files are being written (they are then left
+//! incomplete, and replaced when the restarted `stress` appends the same content again).
 //!
 //! The kill moments come from a xorshift generator seeded from the clock; the seed is printed,
 //! and `EDS_CRASH_SEED=<seed>` replays a run.
@@ -221,6 +224,18 @@ fn check_library(db: &Path, key: &ed25519_dalek::VerifyingKey, acked: &BTreeMap<
         "{} acknowledged records present; chain of {} records verifies",
         acked.len(),
         chain.len()
+    );
+    // The stored checkpoint may lag the records after a kill (it is written after them), never
+    // lead them: the exported bundle verifies and its checkpoint covers at least every
+    // acknowledged record.
+    let out = db.with_file_name("bundle");
+    ledger.export(&out).expect("export after the last kill");
+    let report = eds_shared::bundle::verify_bundle(&out, &trust).expect("verify the bundle");
+    assert!(report.valid, "bundle: {:?}", report.failure);
+    let size = report.checkpoint_size.expect("a checkpoint");
+    assert!(
+        size > last,
+        "the checkpoint covers {size} records, the last acknowledged is {last}"
     );
 }
 

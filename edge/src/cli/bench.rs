@@ -1,13 +1,24 @@
 //! `eds bench ledger`: the ledger's DESIGN §9 targets, each measured against its peer or physical
 //! limit in the same run, on the same directory (so the same disk):
 //!
-//! - (a) raw fsync rate: 256-byte write + `File::sync_data`, in a loop (interleaved with (b) in
-//!   rounds so that the disk's drift during the run hits both alike);
-//! - (b) durable appends with one flush each → target b/a ≥ 0.8;
+//! - (a) raw fsync rate: a write of the bytes one append writes (its share of sled's log plus
+//!   the blob), then `File::sync_data`, in a loop on one file;
+//! - (b) durable appends with one flush each, each with a blob → target b/a ≥ 0.8;
+//! - (a2) the physical floor of such an append: a new blob file (write, then `fdatasync` and
+//!   a directory `fsync` together), *then* the record (write + `fdatasync`) — the blob must be
+//!   durable before the record is written, so two device flushes one after the other;
+//! - (a0) raw fsync rate for the record bytes alone, and (b0) one-flush appends without blobs
+//!   → target b0/a0 ≥ 0.8;
+//! - (s) sled's own write path with a real sync: insert a value of a record's size and one of
+//!   the checkpoint's size, `Db::flush`, `fdatasync` of sled's `db` file — what (b0) costs without
+//!   signing, encoding and checks: the ceiling of any ledger built on sled 0.34 this way;
 //! - (c) durable appends in batches (group commit) → target ≥ 10,000 records/s;
 //! - (d) chain verification via `ChainVerifier` over the stored records (`Ledger::verify`);
 //! - (e) raw ed25519-dalek `verify_batch` over the same signatures and messages → target
-//!   d/e ≥ 0.8; (d) and (e) alternate in rounds too.
+//!   d/e ≥ 0.8.
+//!
+//! (a), (b), (a2), (a0), (b0) and (s) alternate operation by operation, and (d) and (e) in
+//! rounds, so that drift in the disk's or the CPU's speed during the run hits each alike.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -29,8 +40,7 @@ pub enum BenchCommand {
         /// Records for the batched append, verification and raw batch-verify runs.
         #[arg(long, default_value_t = 20_000)]
         records: u64,
-        /// Appends for the one-flush run and fsyncs for the raw fsync run (default:
-        /// min(records, 2000)).
+        /// Operations in each of the one-flush and raw fsync runs (default: min(records, 1000)).
         #[arg(long)]
         flush_records: Option<u64>,
         /// Records per batch in the batched run.
@@ -59,7 +69,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             dir,
             json,
         } => {
-            let flush_records = flush_records.unwrap_or(records.min(2000)).max(1);
+            let flush_records = flush_records.unwrap_or(records.min(1000)).max(1);
             bench_ledger(
                 records.max(1),
                 flush_records,
@@ -99,46 +109,185 @@ fn entry(dev: &DeviceId, i: u64, blob_bytes: usize) -> Entry {
     e
 }
 
-/// Rounds in which the raw fsync loop and the one-flush appends alternate, so that drift in the
-/// disk's speed during the run affects both alike.
-const ROUNDS: u64 = 10;
+/// Number of interleaved one-flush lines: (a), (b), (a2), (a0), (b0), (s).
+const LINES: usize = 6;
 
-/// (a) and (b), interleaved: returns (raw fsyncs/s, one-flush appends/s).
-fn fsync_and_one_flush(
+/// Appends made before timing, to measure the bytes sled writes per append.
+const WARM_UP: u64 = 16;
+
+/// Rates (per second) of the interleaved one-flush runs.
+struct FlushRates {
+    /// Bytes sled writes to its log per append (record, checkpoint, sled's headers).
+    log_bytes: u64,
+    raw: f64,
+    append: f64,
+    floor: f64,
+    raw_record: f64,
+    append_no_blob: f64,
+    sled: f64,
+}
+
+/// A file appended to with `write + fdatasync`.
+struct RawLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl RawLog {
+    fn create(path: PathBuf) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .create_new(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| path.display().to_string())?;
+        Ok(RawLog { file, path })
+    }
+
+    fn write_synced(&mut self, buf: &[u8]) -> Result<()> {
+        self.file
+            .write_all(buf)
+            .and_then(|_| self.file.sync_data())
+            .with_context(|| self.path.display().to_string())
+    }
+}
+
+/// The physical floor of one append with a blob: the blob as a new file (`fdatasync` and the
+/// directory's `fsync` together), then the record.
+fn floor_op(dir: &Path, i: u64, blob: &[u8], log: &mut RawLog, record: &[u8]) -> Result<()> {
+    let path = dir.join(format!("{i:016x}"));
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&path)
+        .with_context(|| path.display().to_string())?;
+    f.write_all(blob)
+        .with_context(|| path.display().to_string())?;
+    std::thread::scope(|s| {
+        let d = s.spawn(|| std::fs::File::open(dir).and_then(|d| d.sync_all()));
+        let r = f.sync_data();
+        d.join()
+            .map_err(|_| anyhow::anyhow!("directory sync thread panicked"))??;
+        r.with_context(|| path.display().to_string())
+    })?;
+    log.write_synced(record)
+}
+
+/// Bytes of sled's data file `db` in ledger directory `dir`.
+fn log_len(dir: &Path) -> Result<u64> {
+    let path = dir.join("db");
+    Ok(std::fs::metadata(&path)
+        .with_context(|| path.display().to_string())?
+        .len())
+}
+
+/// sled alone: a tree and the `db` file to `fdatasync` after each flush.
+struct SledOnly {
+    db: sled::Db,
+    tree: sled::Tree,
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl SledOnly {
+    fn open(dir: &Path) -> Result<Self> {
+        let db = sled::Config::new()
+            .path(dir)
+            .flush_every_ms(None)
+            .open()
+            .with_context(|| dir.display().to_string())?;
+        let tree = db.open_tree("records")?;
+        let path = dir.join("db");
+        let file = std::fs::File::open(&path).with_context(|| path.display().to_string())?;
+        Ok(SledOnly {
+            db,
+            tree,
+            file,
+            path,
+        })
+    }
+
+    fn append(&self, i: u64, record: &[u8], tip: &[u8]) -> Result<()> {
+        self.tree.insert(i.to_be_bytes(), record)?;
+        self.tree.insert(b"tip", tip)?;
+        self.db.flush()?;
+        self.file
+            .sync_data()
+            .with_context(|| self.path.display().to_string())
+    }
+}
+
+/// (a), (b), (a2), (a0), (b0), (s), interleaved.
+fn one_flush_rates(
     dir: &Path,
     key: &SigningKey,
     dev: &DeviceId,
     n: u64,
     blob: usize,
-) -> Result<(f64, f64)> {
-    let path = dir.join("fsync.bin");
-    let mut f = std::fs::OpenOptions::new()
-        .create_new(true)
-        .append(true)
-        .open(&path)
-        .with_context(|| path.display().to_string())?;
-    let ledger = Ledger::open(dir.join("one-flush"))?;
-    let buf = [0x5au8; 256];
-    let (mut t_fsync, mut t_append) = (0.0, 0.0);
-    let (mut done_fsync, mut done_append) = (0, 0);
-    for round in 0..ROUNDS {
-        let k = n * (round + 1) / ROUNDS - n * round / ROUNDS;
-        let t = Instant::now();
-        for _ in 0..k {
-            f.write_all(&buf)
-                .and_then(|_| f.sync_data())
-                .with_context(|| path.display().to_string())?;
-        }
-        t_fsync += t.elapsed().as_secs_f64();
-        done_fsync += k;
-        let t = Instant::now();
-        for _ in 0..k {
-            ledger.append(key, entry(dev, done_append, blob))?;
-            done_append += 1;
-        }
-        t_append += t.elapsed().as_secs_f64();
+) -> Result<FlushRates> {
+    let with_blob = Ledger::open(dir.join("one-flush"))?;
+    let no_blob = Ledger::open(dir.join("one-flush-no-blob"))?;
+    let before = log_len(&dir.join("one-flush-no-blob"))?;
+    for i in 0..WARM_UP {
+        with_blob.append(key, entry(dev, i, blob))?;
+        no_blob.append(key, entry(dev, i, 0))?;
     }
-    Ok((rate(done_fsync, t_fsync), rate(done_append, t_append)))
+    let record_len = no_blob.get(0)?.map_or(0, |r| r.len());
+    let tip_len = no_blob.checkpoint()?.map_or(0, |c| c.len() + 64);
+    let sled_only = SledOnly::open(&dir.join("sled-only"))?;
+    let (sled_record, sled_tip) = (vec![0x5au8; record_len], vec![0x5au8; tip_len]);
+    let record_len = record_len as u64;
+    let log_bytes = ((log_len(&dir.join("one-flush-no-blob"))? - before) / WARM_UP).max(record_len);
+    let record = vec![0x5au8; log_bytes as usize];
+    let record_and_blob = vec![0x5au8; log_bytes as usize + blob];
+    let blob_content = vec![0xa5u8; blob];
+    let mut raw = RawLog::create(dir.join("raw.bin"))?;
+    let mut raw_record = RawLog::create(dir.join("raw-record.bin"))?;
+    let mut floor_log = RawLog::create(dir.join("floor.bin"))?;
+    let floor_dir = dir.join("floor");
+    std::fs::create_dir(&floor_dir).with_context(|| floor_dir.display().to_string())?;
+    // Operation by operation, in a fresh random order each time, so that the disk's drift and
+    // any effect of one operation on the next are shared alike.
+    let mut t = [0.0f64; LINES];
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut order: [usize; LINES] = std::array::from_fn(|l| l);
+    for i in 0..n {
+        for k in (1..LINES).rev() {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            order.swap(k, (rng % (k as u64 + 1)) as usize);
+        }
+        for line in order {
+            // Entries are built before the clock starts.
+            let mut e = match line {
+                1 => Some(entry(dev, WARM_UP + i, blob)),
+                4 => Some(entry(dev, WARM_UP + i, 0)),
+                _ => None,
+            };
+            let start = Instant::now();
+            match line {
+                0 => raw.write_synced(&record_and_blob)?,
+                1 | 4 => {
+                    let ledger = if line == 1 { &with_blob } else { &no_blob };
+                    let e = e.take().context("entry")?;
+                    ledger.append(key, e)?;
+                }
+                2 => floor_op(&floor_dir, i, &blob_content, &mut floor_log, &record)?,
+                3 => raw_record.write_synced(&record)?,
+                _ => sled_only.append(i, &sled_record, &sled_tip)?,
+            }
+            t[line] += start.elapsed().as_secs_f64();
+        }
+    }
+    Ok(FlushRates {
+        log_bytes,
+        raw: rate(n, t[0]),
+        append: rate(n, t[1]),
+        floor: rate(n, t[2]),
+        raw_record: rate(n, t[3]),
+        append_no_blob: rate(n, t[4]),
+        sled: rate(n, t[5]),
+    })
 }
 
 fn batched(
@@ -241,7 +390,7 @@ fn bench_ledger(
     let vk = key.verifying_key();
     let dev = DeviceId::new("bench-device")?;
 
-    let (fsync, one) = fsync_and_one_flush(dir, &key, &dev, flush_records, blob_bytes)?;
+    let f = one_flush_rates(dir, &key, &dev, flush_records, blob_bytes)?;
     let ledger = Ledger::open(dir.join("batched"))?;
     let batch_rate = batched(&ledger, &key, &dev, records, batch, blob_bytes)?;
     let mut trust = TrustedKeys::new();
@@ -253,11 +402,18 @@ fn bench_ledger(
         raw_small,
     } = verify_rates(&ledger, &trust, &vk)?;
 
-    let r_flush = one / fsync;
+    let r_flush = f.append / f.raw;
+    let r_floor = f.append / f.floor;
+    let r_floor_raw = f.floor / f.raw;
+    let r_no_blob = f.append_no_blob / f.raw_record;
+    let r_sled = f.sled / f.raw_record;
+    let r_no_blob_sled = f.append_no_blob / f.sled;
     let r_verify = verify / raw;
     let ok_flush = r_flush >= 0.8;
+    let ok_no_blob = r_no_blob >= 0.8;
     let ok_batch = batch_rate >= 10_000.0;
     let ok_verify = r_verify >= 0.8;
+    let raw_bytes = f.log_bytes as usize + blob_bytes;
     if as_json {
         let v = json!({
             "dir": parent.display().to_string(),
@@ -265,17 +421,29 @@ fn bench_ledger(
             "flush_records": flush_records,
             "batch": batch,
             "blob_bytes": blob_bytes,
-            "raw_fsync_per_s": fsync,
-            "one_flush_appends_per_s": one,
+            "log_bytes_per_append": f.log_bytes,
+            "raw_fsync_per_s": f.raw,
+            "raw_fsync_bytes": raw_bytes,
+            "one_flush_appends_per_s": f.append,
+            "blob_then_record_floor_per_s": f.floor,
+            "raw_fsync_record_per_s": f.raw_record,
+            "one_flush_appends_no_blob_per_s": f.append_no_blob,
+            "sled_insert_flush_fdatasync_per_s": f.sled,
             "batched_appends_per_s": batch_rate,
             "verify_records_per_s": verify,
             "raw_batch_verify_per_s": raw,
             "raw_batch_verify_signatures": raw_n,
             "raw_batch_verify_256_per_s": raw_small,
             "ratio_one_flush_to_fsync": r_flush,
+            "ratio_one_flush_to_floor": r_floor,
+            "ratio_floor_to_fsync": r_floor_raw,
+            "ratio_one_flush_no_blob_to_fsync": r_no_blob,
+            "ratio_sled_to_fsync": r_sled,
+            "ratio_one_flush_no_blob_to_sled": r_no_blob_sled,
             "ratio_verify_to_raw": r_verify,
             "targets": {
                 "one_flush_ge_0_8_fsync": ok_flush,
+                "one_flush_no_blob_ge_0_8_fsync": ok_no_blob,
                 "batched_ge_10000": ok_batch,
                 "verify_ge_0_8_raw": ok_verify,
             },
@@ -284,27 +452,55 @@ fn bench_ledger(
     } else {
         println!(
             "eds bench ledger in {}: {records} records (batches of {batch}), \
-             {flush_records} single appends, {blob_bytes}-byte blob per record",
-            parent.display()
+             {flush_records} single appends per run, {blob_bytes}-byte blob per record, \
+             {} bytes of sled log per append",
+            parent.display(),
+            f.log_bytes
         );
-        println!("(a) raw fsync (256 B write + sync_data)  {fsync:>10.0} /s");
         println!(
-            "(b) durable appends, one flush each      {one:>10.0} /s   b/a = {r_flush:.2} \
+            "(a)  raw fsync ({raw_bytes} B write + sync_data)   {:>10.0} /s",
+            f.raw
+        );
+        println!(
+            "(b)  durable appends with a blob, one flush {:>10.0} /s   b/a = {r_flush:.2} \
              (target >= 0.80) {}",
+            f.append,
             verdict(ok_flush)
         );
         println!(
-            "(c) durable appends, batched             {batch_rate:>10.0} /s   \
+            "(a2) floor: blob file synced, then record  {:>10.0} /s   b/a2 = {r_floor:.2}, \
+             a2/a = {r_floor_raw:.2}",
+            f.floor
+        );
+        println!(
+            "(a0) raw fsync ({} B write + sync_data)   {:>10.0} /s",
+            f.log_bytes, f.raw_record
+        );
+        println!(
+            "(b0) durable appends, no blob, one flush   {:>10.0} /s   b0/a0 = {r_no_blob:.2} \
+             (target >= 0.80) {}",
+            f.append_no_blob,
+            verdict(ok_no_blob)
+        );
+        println!(
+            "(s)  sled insert + flush + fdatasync       {:>10.0} /s   s/a0 = {r_sled:.2}, \
+             b0/s = {r_no_blob_sled:.2}",
+            f.sled
+        );
+        println!(
+            "(c)  durable appends, batched              {batch_rate:>10.0} /s   \
              (target >= 10000) {}",
             verdict(ok_batch)
         );
         println!(
-            "(d) chain verification (ChainVerifier)   {verify:>10.0} /s   d/e = {r_verify:.2} \
+            "(d)  chain verification (ChainVerifier)    {verify:>10.0} /s   d/e = {r_verify:.2} \
              (target >= 0.80) {}",
             verdict(ok_verify)
         );
-        println!("(e) raw ed25519 verify_batch, one call   {raw:>10.0} /s   ({raw_n} signatures)");
-        println!("    (info) raw verify_batch by {SMALL_BATCH}      {raw_small:>10.0} /s");
+        println!(
+            "(e)  raw ed25519 verify_batch, one call    {raw:>10.0} /s   ({raw_n} signatures)"
+        );
+        println!("     (info) raw verify_batch by {SMALL_BATCH}       {raw_small:>10.0} /s");
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -150,9 +150,11 @@ pub enum LedgerError {
         /// What failed.
         reason: String,
     },
-    /// A thread panicked while holding a ledger lock; the in-memory state can no longer be
-    /// trusted. Reopen the ledger.
-    #[error("ledger lock poisoned by a panicked writer; reopen the ledger")]
+    /// A thread panicked while holding a ledger lock, or a write failed part-way; the in-memory
+    /// state can no longer be trusted. Reopen the ledger.
+    #[error(
+        "ledger handle unusable (a writer panicked or a write failed part-way); reopen the ledger"
+    )]
     Poisoned,
 }
 

@@ -6,24 +6,20 @@ use std::path::Path;
 use eds_proto::record::{Hash, Record};
 use eds_shared::bundle::BundleWriter;
 use eds_shared::chain::BlobSource;
-use eds_shared::sign::blob_hash;
 
+use super::blobs::BlobStore;
 use super::{Ledger, LedgerError};
 
-/// A [`BlobSource`] backed by the ledger's `blobs` tree: looks the content up by hash and
-/// re-hashes it, so a blob altered in the store is reported with its actual hash.
+/// A [`BlobSource`] backed by the ledger's blob files: reads the content by hash and re-hashes
+/// it, so a blob altered on disk is reported with its actual hash and length.
 #[derive(Debug, Clone, Copy)]
-pub struct TreeBlobSource<'a> {
-    tree: &'a sled::Tree,
+pub struct StoreBlobSource<'a> {
+    store: &'a BlobStore,
 }
 
-impl BlobSource for TreeBlobSource<'_> {
+impl BlobSource for StoreBlobSource<'_> {
     fn stat(&self, hash: &Hash) -> std::io::Result<Option<(u64, Hash)>> {
-        match self.tree.get(hash) {
-            Ok(Some(v)) => Ok(Some((v.len() as u64, blob_hash(&v)))),
-            Ok(None) => Ok(None),
-            Err(e) => Err(std::io::Error::other(e)),
-        }
+        self.store.stat(hash)
     }
 }
 
@@ -40,26 +36,32 @@ pub struct ExportSummary {
 
 impl Ledger {
     /// A [`BlobSource`] over this ledger's blobs.
-    pub fn blob_source(&self) -> TreeBlobSource<'_> {
-        TreeBlobSource { tree: &self.blobs }
+    pub fn blob_source(&self) -> StoreBlobSource<'_> {
+        StoreBlobSource { store: &self.blobs }
     }
 
     /// Writes an evidence bundle to `out` (which must not exist or be empty): every record in
     /// order, every blob they reference, every public key the ledger has used and the latest
-    /// checkpoint.
+    /// checkpoint (which normally covers every record; after a crash between a record and its
+    /// checkpoint it can cover fewer, which the bundle verifier accepts).
     pub fn export(&self, out: &Path) -> Result<ExportSummary, LedgerError> {
         let (len, keys, checkpoint) = {
             let st = self.lock_state()?;
-            (st.len(), st.keys.clone(), st.checkpoint.clone())
+            let note = st.checkpoint.as_ref().map(|c| c.note.clone());
+            (st.len(), st.keys.clone(), note)
         };
-        let checkpoint = match checkpoint {
-            Some(c) if len > 0 => c,
-            _ => {
-                return Err(LedgerError::Empty {
-                    path: self.path.clone(),
-                })
-            }
-        };
+        if len == 0 {
+            return Err(LedgerError::Empty {
+                path: self.path.clone(),
+            });
+        }
+        let checkpoint = checkpoint.ok_or_else(|| LedgerError::Checkpoint {
+            reason: format!(
+                "ledger {} holds {len} records but no signed checkpoint yet (a crash came before \
+                 the first one was stored); the next append writes one",
+                self.path.display()
+            ),
+        })?;
         let bundle = |e: &dyn std::fmt::Display| LedgerError::Bundle {
             path: out.to_owned(),
             reason: e.to_string(),

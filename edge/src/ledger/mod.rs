@@ -1,17 +1,22 @@
-//! The edge ledger: Ed25519-signed, BLAKE3 hash-chained records in a local sled 0.34 store.
+//! The edge ledger: Ed25519-signed, BLAKE3 hash-chained records in a local sled 0.34 store,
+//! their blobs in content-addressed files beside it.
 //!
-//! - [`Ledger::open`] creates or reopens a store and checks that its tail is consistent (a torn
-//!   or altered tail is a [`LedgerError::Corrupt`] naming the sequence, never repaired).
-//! - [`Ledger::append`] / [`Ledger::append_batch`] store blobs (content-addressed by BLAKE3) and
-//!   signed records, the Merkle frontier and a freshly signed checkpoint in one sled
-//!   transaction, then return only once the data is durable (`db.flush()`). Concurrent callers
-//!   share flushes (group commit).
+//! - [`Ledger::open`] creates or reopens a store, makes what sled wrote durable, and checks that
+//!   its tail is consistent (a torn or altered tail is a [`LedgerError::Corrupt`] naming the
+//!   sequence, never repaired).
+//! - [`Ledger::append`] / [`Ledger::append_batch`] first make the blobs durable as files
+//!   (content-addressed by BLAKE3), then write the signed records and a freshly signed
+//!   checkpoint, and return only once they are durable: sled's flush followed by an `fdatasync`
+//!   of sled's files. Concurrent callers share flushes (group commit).
 //! - [`Ledger::rotate_key`] appends a key-rotation record signed by the old key.
 //! - [`Ledger::export`] writes an evidence bundle; [`Ledger::verify`] re-verifies the whole chain.
 //!
-//! Nothing is ever deleted from the store. Layout of the trees and meta keys: [`store`].
+//! Nothing is ever deleted from the store. Layout: [`store`]; blob files: [`blobs`]; what is
+//! synced and why: [`durable`].
 
 mod append;
+pub mod blobs;
+pub mod durable;
 mod error;
 mod export;
 pub mod store;
@@ -19,15 +24,17 @@ mod verify;
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicU64;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard};
 
 use ed25519_dalek::VerifyingKey;
 use eds_proto::record::{DeviceId, Hash, RecordKind, ReferenceModel};
 
 pub use error::LedgerError;
-pub use export::{ExportSummary, TreeBlobSource};
+pub use export::{ExportSummary, StoreBlobSource};
 
+use blobs::BlobStore;
+use durable::SledFiles;
 use store::State;
 
 /// Software version recorded by this build: `eds/<crate version>`.
@@ -119,17 +126,24 @@ pub struct Ledger {
     path: PathBuf,
     db: sled::Db,
     records: sled::Tree,
-    blobs: sled::Tree,
     meta: sled::Tree,
     receipts: sled::Tree,
+    /// The blob files.
+    blobs: BlobStore,
+    /// sled's files, synced after each flush.
+    files: SledFiles,
     /// Writer state; held for read-head / sign / insert.
     state: Mutex<State>,
-    /// Number of records whose transaction has committed (not necessarily durable).
+    /// Number of records written to sled (not necessarily durable).
     written: AtomicU64,
     /// Number of records known durable; held while flushing.
     durable: Mutex<u64>,
+    /// The same, readable without waiting for a flush in progress.
+    durable_len: AtomicU64,
     /// Number of flushes issued.
     flushes: AtomicU64,
+    /// Set when a write failed part-way: the in-memory state may no longer match the store.
+    failed: AtomicBool,
 }
 
 /// How long [`Ledger::open`] waits for sled's file lock (a handle dropped just before may still
@@ -139,7 +153,9 @@ const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
 fn open_db(path: &Path) -> sled::Result<sled::Db> {
     let start = std::time::Instant::now();
     loop {
-        match sled::Config::new().path(path).open() {
+        // No background flusher: every write the ledger needs durable is flushed (and synced)
+        // explicitly, and a periodic flush would only compete with those.
+        match sled::Config::new().path(path).flush_every_ms(None).open() {
             Err(sled::Error::Io(e))
                 if e.to_string().contains("could not acquire lock")
                     && start.elapsed() < LOCK_WAIT =>
@@ -166,23 +182,29 @@ impl Ledger {
         };
         let db = open_db(&path).map_err(storage)?;
         let records = db.open_tree("records").map_err(storage)?;
-        let blobs = db.open_tree("blobs").map_err(storage)?;
         let meta = db.open_tree("meta").map_err(storage)?;
         let receipts = db.open_tree("receipts").map_err(storage)?;
-        let state = store::load_state(&path, &meta)?;
-        store::check_tail(&path, &records, &state)?;
+        if store::init_format(&path, &meta)? {
+            db.flush().map_err(storage)?;
+        }
+        let blobs = BlobStore::open(&path)?;
+        let files = SledFiles::open(&path, &[blobs.root()])?;
+        let state = store::load_state(&path, &records, &meta, &blobs)?;
         let len = state.len();
         Ok(Ledger {
             path,
             db,
             records,
-            blobs,
             meta,
             receipts,
+            blobs,
+            files,
             state: Mutex::new(state),
             written: AtomicU64::new(len),
             durable: Mutex::new(len),
+            durable_len: AtomicU64::new(len),
             flushes: AtomicU64::new(0),
+            failed: AtomicBool::new(false),
         })
     }
 
@@ -204,6 +226,9 @@ impl Ledger {
     }
 
     fn lock_state(&self) -> Result<MutexGuard<'_, State>, LedgerError> {
+        if self.failed.load(Ordering::Acquire) {
+            return Err(LedgerError::Poisoned);
+        }
         self.state.lock().map_err(|_| LedgerError::Poisoned)
     }
 
@@ -245,9 +270,26 @@ impl Ledger {
         Ok(self.lock_state()?.keys.clone())
     }
 
-    /// The latest signed checkpoint (C2SP signed note text), `None` for an empty ledger.
+    /// Number of records known durable (acknowledged, or covered by a completed flush). Records
+    /// beyond it may be readable already but could still be lost in a crash: anything that
+    /// leaves the device (the uplink) should stop here.
+    /// Does not wait for a flush in progress.
+    pub fn durable_len(&self) -> Result<u64, LedgerError> {
+        if self.failed.load(Ordering::Acquire) {
+            return Err(LedgerError::Poisoned);
+        }
+        Ok(self.durable_len.load(Ordering::Acquire))
+    }
+
+    /// The latest stored signed checkpoint (C2SP signed note text), `None` before the first
+    /// append of an empty ledger. It normally covers every record; after a crash it can cover
+    /// fewer (it is written after the records, and the next append replaces it), never more.
     pub fn checkpoint(&self) -> Result<Option<String>, LedgerError> {
-        Ok(self.lock_state()?.checkpoint.clone())
+        Ok(self
+            .lock_state()?
+            .checkpoint
+            .as_ref()
+            .map(|c| c.note.clone()))
     }
 
     /// The current Merkle tree root over the record hashes (RFC 6962, SHA-256).
@@ -275,12 +317,19 @@ impl Ledger {
         })
     }
 
-    /// The content of the blob with BLAKE3 hash `hash`.
+    /// The content of the blob with BLAKE3 hash `hash`, as stored (not re-hashed: a file altered
+    /// on disk is returned as it is; [`Ledger::verify`] and the bundle verifier check hashes).
     pub fn blob(&self, hash: &Hash) -> Result<Option<sled::IVec>, LedgerError> {
-        self.blobs.get(hash).map_err(self.storage())
+        Ok(self.blobs.read(hash)?.map(sled::IVec::from))
     }
 
-    /// The `receipts` tree, where the cloud's receipts are kept (reserved for the uplink).
+    /// The file that holds (or would hold) the blob with hash `hash`.
+    pub fn blob_path(&self, hash: &Hash) -> PathBuf {
+        self.blobs.path(hash)
+    }
+
+    /// The `receipts` tree, where the cloud's receipts are kept (reserved for the uplink). Make
+    /// a write to it durable with [`Ledger::sync`].
     pub fn receipts(&self) -> &sled::Tree {
         &self.receipts
     }

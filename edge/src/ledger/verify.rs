@@ -5,7 +5,8 @@
 //! the record hashes into a Merkle frontier. The caller's thread runs the [`ChainVerifier`]
 //! (decoding, chain rules, batched signature checks) on what the reader sends, so blob hashing and
 //! Merkle hashing stay off the signature-verification path. Once the chain verifies, the stored
-//! meta data is checked against it: head hash, Merkle root and the latest signed checkpoint.
+//! state is checked against it: head hash, Merkle root and the latest signed checkpoint (which
+//! may cover a prefix of the records after a crash, never more than all of them).
 
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 
@@ -55,7 +56,7 @@ impl BlobSource for Prefetched<'_> {
 
 impl Ledger {
     /// Runs the chain verifier over every stored record (as of the call; records appended
-    /// meanwhile are not included), with blobs checked against the `blobs` tree, then checks the
+    /// meanwhile are not included), with blobs checked against the blob files, then checks the
     /// stored head, Merkle frontier and latest checkpoint against the verified chain.
     ///
     /// Errors: a gap in the records tree or a head mismatch is [`LedgerError::Corrupt`]; a chain
@@ -66,23 +67,30 @@ impl Ledger {
             let st = self.lock_state()?;
             (st.len(), st.head, st.frontier.root(), st.checkpoint.clone())
         };
-        let (chain, frontier) = std::thread::scope(|s| {
+        let mismatch = |reason: String| LedgerError::CheckpointMismatch { reason };
+        let cp_size = checkpoint.as_ref().map_or(0, |c| c.size);
+        if cp_size > len {
+            return Err(mismatch(format!(
+                "the stored checkpoint covers {cp_size} records but the ledger holds {len}"
+            )));
+        }
+        let (chain, frontiers) = std::thread::scope(|s| {
             let (tx, rx) = sync_channel::<Msg>(4);
-            let reader = s.spawn(move || self.read_for_verify(len, tx));
+            let reader = s.spawn(move || self.read_for_verify(len, cp_size, tx));
             let chain = self.run_verifier(rx, trust);
-            let frontier = reader.join().map_err(|_| LedgerError::Poisoned)?;
-            Ok::<_, LedgerError>((chain?, frontier))
+            let frontiers = reader.join().map_err(|_| LedgerError::Poisoned)?;
+            Ok::<_, LedgerError>((chain?, frontiers))
         })?;
         if let Some(h) = head {
             if chain.head_hash() != h.hash || chain.len() != len {
                 return Err(self.corrupt(
                     h.sequence,
-                    "meta head differs from the verified chain".into(),
+                    "the loaded head differs from the verified chain".into(),
                 ));
             }
         }
-        let mismatch = |reason: String| LedgerError::CheckpointMismatch { reason };
-        let frontier = frontier.ok_or_else(|| mismatch("Merkle frontier not computed".into()))?;
+        let (frontier, cp_root) =
+            frontiers.ok_or_else(|| mismatch("Merkle frontier not computed".into()))?;
         if frontier.size() != len || frontier.root() != stored_root {
             return Err(mismatch(format!(
                 "stored Merkle frontier root {} differs from the root {} over the {len} records",
@@ -90,8 +98,12 @@ impl Ledger {
                 hex::encode(frontier.root())
             )));
         }
+        // No checkpoint at all: possible only when a crash came before the first append's
+        // flush completed, so no record was ever acknowledged; the next append writes one.
+        let Some(stored) = checkpoint else {
+            return Ok(chain);
+        };
         let origin = device_origin(chain.device_id().as_str());
-        let text = checkpoint.ok_or_else(|| mismatch("no checkpoint stored".into()))?;
         let verifiers = chain
             .signing_keys()
             .iter()
@@ -99,12 +111,19 @@ impl Ledger {
             .map(|k| NoteVerifier::new(origin.clone(), *k))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| mismatch(e.to_string()))?;
-        let cp = verify_checkpoint(&text, &verifiers).map_err(|e| mismatch(e.to_string()))?;
-        if cp.origin() != origin || cp.size() != len || *cp.root_hash() != frontier.root() {
+        let cp =
+            verify_checkpoint(&stored.note, &verifiers).map_err(|e| mismatch(e.to_string()))?;
+        if cp.origin() != origin
+            || cp.size() != stored.size
+            || *cp.root_hash() != cp_root
+            || stored.root != cp_root
+        {
             return Err(mismatch(format!(
-                "checkpoint ({}, size {}) does not commit to the {len} stored records",
+                "checkpoint ({}, size {}) does not commit to the first {} of the {len} stored \
+                 records",
                 cp.origin(),
-                cp.size()
+                cp.size(),
+                stored.size
             )));
         }
         Ok(chain)
@@ -141,10 +160,17 @@ impl Ledger {
     }
 
     /// The reader side: sends the first `len` records with their blob answers; returns the
-    /// Merkle frontier over them (`None` if it stopped early).
-    fn read_for_verify(&self, len: u64, tx: SyncSender<Msg>) -> Option<Frontier> {
+    /// Merkle frontier over them and the Merkle root over the first `prefix` of them (`None` if
+    /// it stopped early).
+    fn read_for_verify(
+        &self,
+        len: u64,
+        prefix: u64,
+        tx: SyncSender<Msg>,
+    ) -> Option<(Frontier, Hash)> {
         let blobs = self.blob_source();
         let mut frontier = Frontier::new();
+        let mut prefix_root = frontier.root();
         let mut chunk = Vec::with_capacity(CHUNK);
         let mut expected = 0u64;
         // Records read before a store problem go first: their failures come first.
@@ -195,6 +221,9 @@ impl Ledger {
                 }
             }
             expected += 1;
+            if expected == prefix {
+                prefix_root = frontier.root();
+            }
         }
         if expected != len {
             let e = self.corrupt(expected, format!("record {expected} is missing"));
@@ -203,6 +232,6 @@ impl Ledger {
         if !chunk.is_empty() && tx.send(Msg::Records(chunk)).is_err() {
             return None;
         }
-        Some(frontier)
+        Some((frontier, prefix_root))
     }
 }
