@@ -1,14 +1,15 @@
 //! Helpers for the cross-crate end-to-end tests in `tests/tests/`: locating the workspace's
 //! binaries (built on first use) and running them as processes.
 
+pub mod ingest;
 pub mod vectors;
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-/// Path of a workspace binary (`eds`, `eds-verify`), building the workspace's binaries once per
-/// test process so that `cargo test -p eds-tests` works on its own.
+/// Path of a workspace binary (`eds`, `eds-verify`, `eds-cloud`), building the workspace's
+/// binaries once per test process so that `cargo test -p eds-tests` works on its own.
 pub fn bin(name: &str) -> PathBuf {
     static BUILT: OnceLock<()> = OnceLock::new();
     let dir = target_dir();
@@ -23,9 +24,32 @@ pub fn bin(name: &str) -> PathBuf {
             "eds-edge",
             "-p",
             "eds-shared",
+            "-p",
+            "eds-cloud",
         ]);
         if dir.ends_with("release") {
             cmd.arg("--release");
+        }
+        // Not the variables cargo set for this test process: build scripts that track one of
+        // them (ring's tracks CARGO_MANIFEST_DIR) would otherwise see a change between this
+        // build and a plain `cargo build`, and every crate above them would be rebuilt each time.
+        for (name, _) in std::env::vars_os() {
+            let name = name.to_string_lossy();
+            if name.starts_with("CARGO_PKG_")
+                || name.starts_with("CARGO_BIN_")
+                || [
+                    "CARGO_MANIFEST_DIR",
+                    "CARGO_MANIFEST_PATH",
+                    "CARGO_MANIFEST_LINKS",
+                    "CARGO_CRATE_NAME",
+                    "CARGO_PRIMARY_PACKAGE",
+                    "CARGO_TARGET_TMPDIR",
+                    "OUT_DIR",
+                ]
+                .contains(&name.as_ref())
+            {
+                cmd.env_remove(name.as_ref());
+            }
         }
         let status = cmd
             .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))

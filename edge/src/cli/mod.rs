@@ -3,6 +3,7 @@
 mod bench;
 mod json;
 mod ledger;
+mod push;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -39,6 +40,8 @@ enum Command {
     /// Benchmarks (DESIGN §9 targets, measured against the peer in the same run).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Upload the ledger to the cloud ingest and store its receipt (exit 1 refused, 2 could not run).
+    Push(push::PushArgs),
 }
 
 /// Runs a parsed command line.
@@ -47,6 +50,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Keygen { out } => keygen(&out),
         Command::Ledger(cmd) => ledger::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Push(a) => push::run(a),
     }
 }
 

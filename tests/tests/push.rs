@@ -1,0 +1,282 @@
+//! `eds push` end to end, every part a process on the embedded defaults (a local WORM store):
+//! `eds keygen`, `eds ledger append` with blobs (one above 3 MiB, so it takes several chunks),
+//! `eds-cloud serve`, `eds push`; then the cloud's evidence bundle, downloaded and unpacked,
+//! must pass `eds-verify` with the device key, a second push must send nothing, and the receipt
+//! must be in the ledger. Also: a cut blob upload resumes with the missing ranges only, an
+//! unregistered device is refused (exit 1, `unknown_device`) and no server is exit 2.
+
+use std::path::Path;
+
+use eds_edge::ledger::Ledger;
+use eds_tests::ingest::*;
+use eds_tests::run;
+
+const CHUNK: u64 = 1 << 20;
+
+fn write(dir: &Path, name: &str, content: &[u8]) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, content).unwrap();
+    p
+}
+
+fn start_cloud(dir: &Path, devices: &[(&str, &str)]) -> Cloud {
+    let config = write_config(
+        &dir.join("cloud.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store")),
+        devices,
+        "",
+    );
+    Cloud::start(&config, &dir.join("cloud.log"))
+}
+
+fn n(v: &serde_json::Value, field: &str) -> u64 {
+    v[field]
+        .as_u64()
+        .unwrap_or_else(|| panic!("no number {field} in {v}"))
+}
+
+fn receipt_in_ledger(db: &Path, size: u64) -> Option<String> {
+    let ledger = Ledger::open_existing(db).unwrap();
+    let v = ledger.receipts().get(size.to_be_bytes()).unwrap();
+    v.map(|b| String::from_utf8(b.to_vec()).unwrap())
+}
+
+#[test]
+fn push_uploads_records_blobs_and_checkpoint_and_a_second_push_sends_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let device = "robot-push-1";
+    let key = dir.join("device.key");
+    let pubkey = keygen(&key);
+    let db = dir.join("ledger");
+
+    let report = write(dir, "report.json", br#"{"compliant_pct":97.5}"#);
+    let heatmap = write(dir, "heatmap.png", &pseudo_random("heatmap", 50_000));
+    let big_len = 3 * CHUNK + 300_000;
+    let scan = write(dir, "scan.bin", &pseudo_random("scan", big_len as usize));
+    let flag = write(
+        dir,
+        "flag.json",
+        br#"{"deviation_mm":31.5,"class":"dent","location":{"x_m":1.5,"y_m":2.0,"z_m":0.3}}"#,
+    );
+    let mut hashes = vec![
+        append(&db, &key, device, "mission_start", &[], None),
+        append(&db, &key, device, "report", &[&report, &heatmap], None),
+        append(&db, &key, device, "sweep", &[&scan], None),
+        append(&db, &key, device, "flag", &[], Some(&flag)),
+        // The same content again: one blob in the cloud.
+        append(&db, &key, device, "report", &[&report], None),
+        append(&db, &key, device, "mission_end", &[], None),
+    ];
+    let records = hashes.len() as u64;
+    let blob_bytes = 22 + 50_000 + big_len;
+
+    let cloud = start_cloud(dir, &[(device, &pubkey)]);
+    assert!(cloud_head(&cloud.url, device).is_none());
+
+    // First push: everything.
+    let p = push(&db, &cloud.url, &[]);
+    assert_eq!(p.code, 0, "{p:?}\ncloud log:\n{}", cloud.log());
+    let v = &p.json;
+    assert_eq!(v["ok"], true, "{v}");
+    assert_eq!(v["device_id"], device);
+    assert!(v["cloud_records_before"].is_null(), "{v}");
+    assert_eq!(n(v, "records_sent"), records, "{v}");
+    assert_eq!(n(v, "records_stored"), records, "{v}");
+    assert_eq!(n(v, "records_duplicate"), 0, "{v}");
+    assert_eq!(n(v, "blobs_uploaded"), 3, "{v}");
+    assert_eq!(n(v, "blob_bytes_sent"), blob_bytes, "{v}");
+    // report + heatmap in one chunk each, the scan in four 1 MiB chunks.
+    assert_eq!(n(v, "chunks_sent"), 2 + big_len.div_ceil(CHUNK), "{v}");
+    assert_eq!(v["receipt"]["size"], records, "{v}");
+
+    // The cloud holds exactly our chain.
+    let stored: Vec<String> = cloud_records(&cloud.url, device)
+        .iter()
+        .map(|r| hex::encode(eds_shared::sign::record_hash(r)))
+        .collect();
+    assert_eq!(stored, hashes);
+    let head = cloud_head(&cloud.url, device).unwrap();
+    assert_eq!(head["record_hash"], hashes[5].as_str());
+
+    // The receipt is in the ledger, under the tree size, and is the cloud's checkpoint.
+    let receipt = receipt_in_ledger(&db, records).expect("receipt stored");
+    let (status, text) = http_get(&format!("{}/v1/devices/{device}/checkpoint", cloud.url));
+    assert_eq!(status, 200);
+    assert_eq!(receipt, String::from_utf8(text).unwrap());
+    assert_eq!(n(&v["receipt"], "bytes"), receipt.len() as u64);
+    assert!(receipt.contains("— edgesentry/cloud "), "{receipt}");
+
+    // The cloud's bundle verifies offline with the device key (records, blobs, checkpoint).
+    let bundle = fetch_bundle(&cloud.url, device, &dir.join("download"));
+    let (code, verdict) = eds_verify(&bundle, &pubkey);
+    assert_eq!(code, 0, "{verdict}");
+    assert_eq!(verdict["valid"], true);
+    assert_eq!(verdict["records_verified"], records);
+    assert_eq!(verdict["checkpoint_size"], records);
+    assert_eq!(std::fs::read_dir(bundle.join("blobs")).unwrap().count(), 3);
+
+    // Second push: nothing new is stored, no blob byte is sent, the receipt is confirmed.
+    let p = push(&db, &cloud.url, &[]);
+    assert_eq!(p.code, 0, "{p:?}");
+    let v = &p.json;
+    assert_eq!(n(v, "cloud_records_before"), records, "{v}");
+    assert_eq!(n(v, "records_stored"), 0, "{v}");
+    assert_eq!(n(v, "records_sent"), 0, "{v}");
+    assert_eq!(n(v, "blob_bytes_sent"), 0, "{v}");
+    assert_eq!(n(v, "chunks_sent"), 0, "{v}");
+    assert_eq!(v["receipt"]["size"], records, "{v}");
+    assert_eq!(receipt_in_ledger(&db, records).unwrap(), receipt);
+
+    // Human output names what happened.
+    let out = run(
+        "eds",
+        &["push", "--db", db.to_str().unwrap(), "--url", &cloud.url],
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{out:?}");
+    assert!(
+        text.contains(&format!("cloud holds {records} records")),
+        "{text}"
+    );
+    assert!(
+        text.contains(&format!("receipt: tree size {records}")),
+        "{text}"
+    );
+
+    // One more record: only it and its new blob travel (blobs are looked at from the last
+    // receipt on).
+    let extra = write(dir, "extra.bin", &pseudo_random("extra", 10_000));
+    hashes.push(append(&db, &key, device, "sweep", &[&extra, &report], None));
+    let p = push(&db, &cloud.url, &["--batch-records", "1"]);
+    assert_eq!(p.code, 0, "{p:?}");
+    let v = &p.json;
+    assert_eq!(n(v, "start_sequence"), records, "{v}");
+    assert_eq!(n(v, "records_stored"), 1, "{v}");
+    assert_eq!(n(v, "blobs_checked"), 2, "{v}");
+    assert_eq!(n(v, "blobs_already_stored"), 1, "{v}");
+    assert_eq!(n(v, "blob_bytes_sent"), 10_000, "{v}");
+    assert_eq!(v["receipt"]["size"], records + 1, "{v}");
+    assert!(receipt_in_ledger(&db, records + 1).is_some());
+    let bundle = fetch_bundle(&cloud.url, device, &dir.join("download2"));
+    let (code, verdict) = eds_verify(&bundle, &pubkey);
+    assert_eq!(code, 0, "{verdict}");
+    assert_eq!(verdict["head_hash"], hashes[6].as_str());
+}
+
+#[test]
+fn a_cut_blob_upload_resumes_with_the_missing_ranges_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let device = "robot-push-2";
+    let key = dir.join("device.key");
+    let pubkey = keygen(&key);
+    let db = dir.join("ledger");
+    let len = 3 * CHUNK + 12_345;
+    let content = pseudo_random("resume", len as usize);
+    let scan = write(dir, "scan.bin", &content);
+    append(&db, &key, device, "mission_start", &[], None);
+    append(&db, &key, device, "sweep", &[&scan], None);
+    let cloud = start_cloud(dir, &[(device, &pubkey)]);
+
+    // An earlier upload that stopped: the records are stored, two chunks of the blob arrived.
+    let body = {
+        let ledger = Ledger::open_existing(&db).unwrap();
+        let mut s = Vec::new();
+        eds_proto::stream::write_header(&mut s);
+        for r in ledger.range(0..2) {
+            eds_proto::stream::write_frame(&mut s, &r.unwrap().1);
+        }
+        s
+    };
+    let (status, v) = http_send(
+        "POST",
+        &format!("{}/v1/devices/{device}/records", cloud.url),
+        "application/vnd.edgesentry.records",
+        &body,
+    );
+    assert_eq!(status, 200, "{v}");
+    let hash = hex::encode(blake3::hash(&content).as_bytes());
+    for (start, end) in [(0, CHUNK), (2 * CHUNK, 2 * CHUNK + CHUNK / 2)] {
+        let (status, v) = http_send(
+            "PUT",
+            &format!("{}/v1/blobs/{hash}/chunks/{start}", cloud.url),
+            "application/octet-stream",
+            &content[start as usize..end as usize],
+        );
+        assert_eq!(status, 200, "{v}");
+        assert_eq!(v["complete"], false, "{v}");
+    }
+
+    // The push sends only [1 MiB, 2 MiB) and [2.5 MiB, end), in chunks of 700 000 bytes.
+    let p = push(&db, &cloud.url, &["--chunk-bytes", "700000"]);
+    assert_eq!(p.code, 0, "{p:?}\n{}", cloud.log());
+    let v = &p.json;
+    assert_eq!(n(v, "records_sent"), 0, "{v}");
+    assert_eq!(n(v, "blob_bytes_sent"), len - CHUNK - CHUNK / 2, "{v}");
+    let first_gap = CHUNK.div_ceil(700_000);
+    let second_gap = (len - 2 * CHUNK - CHUNK / 2).div_ceil(700_000);
+    assert_eq!(n(v, "chunks_sent"), first_gap + second_gap, "{v}");
+    let (status, stored) = http_get(&format!("{}/v1/blobs/{hash}/content", cloud.url));
+    assert_eq!(status, 200);
+    assert!(
+        stored == content,
+        "the stored blob differs from the original"
+    );
+    let bundle = fetch_bundle(&cloud.url, device, &dir.join("download"));
+    let (code, verdict) = eds_verify(&bundle, &pubkey);
+    assert_eq!(code, 0, "{verdict}");
+}
+
+#[test]
+fn an_unregistered_device_is_refused_with_exit_1() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let registered = keygen(&dir.join("other.key"));
+    let key = dir.join("device.key");
+    keygen(&key);
+    let db = dir.join("ledger");
+    append(&db, &key, "robot-stranger", "note", &[], None);
+    let cloud = start_cloud(dir, &[("robot-known", &registered)]);
+
+    let p = push(&db, &cloud.url, &[]);
+    assert_eq!(p.code, 1, "{p:?}");
+    assert_eq!(p.json["ok"], false, "{}", p.json);
+    assert_eq!(p.json["error"]["code"], "unknown_device", "{}", p.json);
+    assert_eq!(p.json["error"]["status"], 404, "{}", p.json);
+    assert!(p.stderr.contains("unknown_device"), "{}", p.stderr);
+    assert!(receipt_in_ledger(&db, 1).is_none());
+
+    // Human output too.
+    let out = run(
+        "eds",
+        &["push", "--db", db.to_str().unwrap(), "--url", &cloud.url],
+    );
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown_device"));
+}
+
+#[test]
+fn no_server_is_exit_2() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let key = dir.join("device.key");
+    keygen(&key);
+    let db = dir.join("ledger");
+    append(&db, &key, "robot-alone", "note", &[], None);
+    let url = format!("http://127.0.0.1:{}", dead_port());
+
+    let p = push(&db, &url, &[]);
+    assert_eq!(p.code, 2, "{p:?}");
+    assert_eq!(p.json["error"]["code"], "unreachable", "{}", p.json);
+    assert!(p.stderr.contains("could not push"), "{}", p.stderr);
+    assert!(receipt_in_ledger(&db, 1).is_none());
+
+    // A URL that is not one is a usage error: exit 2 as well.
+    let out = run(
+        "eds",
+        &["push", "--db", db.to_str().unwrap(), "--url", "127.0.0.1:1"],
+    );
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+}
