@@ -97,33 +97,76 @@ impl Gate {
         Ok(out)
     }
 
-    /// What the server has of a blob.
+    /// What the server has of a blob. A blob whose chunks cover it but that is not stored yet
+    /// (the replica joining it died, or another is joining it now) is joined here.
     pub async fn blob_status(&self, hash: &Hash) -> Result<BlobStatus, GateError> {
         let length = self.blob_length(hash).await?;
-        if self.store.exists(&layout::blob(hash)).await? {
+        self.status_or_join(hash, length).await
+    }
+
+    fn complete_status(hash: &Hash, length: u64) -> BlobStatus {
+        BlobStatus {
+            hash: hex::encode(hash),
+            length,
+            complete: true,
+            received: vec![],
+            missing_bytes: 0,
+        }
+    }
+
+    async fn status_or_join(&self, hash: &Hash, length: u64) -> Result<BlobStatus, GateError> {
+        // A join that finds a chunk gone (a concurrent join finished or discarded the upload)
+        // looks again; a store that keeps listing chunks it cannot read gets three tries.
+        let mut attempts = 0;
+        loop {
+            if self.store.exists(&layout::blob(hash)).await? {
+                return Ok(Self::complete_status(hash, length));
+            }
+            let chunks = self.chunks(hash).await?;
+            let received = merge(chunks.iter().map(|(o, l, _)| (*o, o + l)).collect());
+            let have: u64 = received.iter().map(|[s, e]| e - s).sum();
+            let missing_bytes = length - have.min(length);
+            attempts += 1;
+            if missing_bytes == 0 && attempts <= 3 {
+                if self.join(hash, length, chunks).await? {
+                    return Ok(Self::complete_status(hash, length));
+                }
+                continue;
+            }
             return Ok(BlobStatus {
                 hash: hex::encode(hash),
                 length,
-                complete: true,
-                received: vec![],
-                missing_bytes: 0,
+                complete: false,
+                received,
+                missing_bytes,
             });
         }
-        let received = merge(
-            self.chunks(hash)
-                .await?
-                .iter()
-                .map(|(o, l, _)| (*o, o + l))
-                .collect(),
-        );
-        let have: u64 = received.iter().map(|[s, e]| e - s).sum();
-        Ok(BlobStatus {
-            hash: hex::encode(hash),
-            length,
-            complete: false,
-            received,
-            missing_bytes: length - have.min(length),
-        })
+    }
+
+    /// Joins chunks that cover the whole blob, checks the hash and stores it. Returns false
+    /// when a chunk vanished while reading (another replica finished or discarded the upload):
+    /// nothing is judged then, the caller re-reads the status.
+    async fn join(
+        &self,
+        hash: &Hash,
+        length: u64,
+        mut chunks: Vec<(u64, u64, String)>,
+    ) -> Result<bool, GateError> {
+        chunks.sort();
+        let mut data = Vec::with_capacity(length as usize);
+        for (o, l, key) in &chunks {
+            if o + l <= data.len() as u64 {
+                continue;
+            }
+            let Some(bytes) = self.store.get(key).await? else {
+                return Ok(self.store.exists(&layout::blob(hash)).await?);
+            };
+            let skip = (data.len() as u64).saturating_sub(*o) as usize;
+            data.extend_from_slice(bytes.get(skip..).unwrap_or_default());
+        }
+        let keys: Vec<String> = chunks.into_iter().map(|(_, _, k)| k).collect();
+        self.finish_blob(hash, Bytes::from(data), &keys).await?;
+        Ok(true)
     }
 
     /// Stores one chunk; completes the blob when every byte has arrived.
@@ -154,21 +197,14 @@ impl Gate {
             ));
         }
         self.metrics.add("eds_blob_chunk_bytes_total", len);
-        let complete = || BlobStatus {
-            hash: hex::encode(hash),
-            length,
-            complete: true,
-            received: vec![],
-            missing_bytes: 0,
-        };
         if offset == 0 && len == length {
             // The whole blob in one request: verify and store it (create-if-absent, so a blob
             // stored before is left as it is).
             self.finish_blob(hash, chunk, &[]).await?;
-            return Ok(complete());
+            return Ok(Self::complete_status(hash, length));
         }
         if self.store.exists(&layout::blob(hash)).await? {
-            return Ok(complete());
+            return Ok(Self::complete_status(hash, length));
         }
         self.store
             .put_if_absent(
@@ -177,26 +213,7 @@ impl Gate {
                 ObjectClass::State,
             )
             .await?;
-        let status = self.blob_status(hash).await?;
-        if status.missing_bytes == 0 {
-            let chunks = self.chunks(hash).await?;
-            let mut data = Vec::with_capacity(length as usize);
-            let mut sorted = chunks.clone();
-            sorted.sort();
-            for (o, l, key) in &sorted {
-                let end = o + l;
-                if end <= data.len() as u64 {
-                    continue;
-                }
-                let bytes = self.store.get(key).await?.unwrap_or_default();
-                let skip = (data.len() as u64).saturating_sub(*o) as usize;
-                data.extend_from_slice(bytes.get(skip..).unwrap_or_default());
-            }
-            let keys: Vec<String> = chunks.into_iter().map(|(_, _, k)| k).collect();
-            self.finish_blob(hash, Bytes::from(data), &keys).await?;
-            return self.blob_status(hash).await;
-        }
-        Ok(status)
+        self.status_or_join(hash, length).await
     }
 
     async fn finish_blob(

@@ -22,6 +22,10 @@ pub struct Config {
     /// Signed-note key name of the cloud's countersignatures.
     #[serde(default = "default_cloud_name")]
     pub cloud_name: String,
+    /// Public keys (hex) of other cloud keys whose countersignatures on stored checkpoints
+    /// this replica serves: an earlier key after a rotation, or another replica's key.
+    #[serde(default)]
+    pub cloud_previous_keys: Vec<String>,
     /// Object store.
     #[serde(default)]
     pub store: StoreConfig,

@@ -4,8 +4,10 @@
 //!
 //! Per device the gate caches a verifier holding the stored chain's state (head, record hashes,
 //! current key). The cache is derived from the store (replaying `records/{device}/`), so a
-//! restarted or second replica rebuilds the same state; whenever a write finds the key taken
-//! (another replica won the race) the cache is dropped and rebuilt.
+//! restarted or second replica rebuilds the same state. The store stays the source of truth:
+//! every read first catches the cache up with records other replicas stored since (one LIST
+//! after the cached head), a batch that finds a gap does the same, and whenever a write finds
+//! the key taken (another replica won the race) the cache is dropped and rebuilt.
 //!
 //! A batch is verified completely on a copy of the state before the first write; a rejected
 //! batch writes nothing (except the evidence of an equivocation).
@@ -87,6 +89,17 @@ pub enum GateError {
     /// The store failed; the request may be retried.
     #[error("{0}")]
     Store(#[from] StoreError),
+    /// A stored countersigned checkpoint carries no signature of a known cloud key (the
+    /// replicas do not share the cloud key, or `cloud_previous_keys` lacks an earlier one).
+    #[error(
+        "stored checkpoint of {device:?} at size {size} is countersigned by no known cloud key"
+    )]
+    StoredReceiptUnverifiable {
+        /// Device.
+        device: String,
+        /// Checkpoint size.
+        size: u64,
+    },
     /// The stored chain does not verify (should never happen; investigate).
     #[error("stored chain of {device:?} does not verify: {error}")]
     StoredChainInvalid {
@@ -110,6 +123,7 @@ impl GateError {
             | GateError::NotFound { code, .. } => code,
             GateError::Store(_) => "storage_unavailable",
             GateError::StoredChainInvalid { .. } => "stored_chain_invalid",
+            GateError::StoredReceiptUnverifiable { .. } => "stored_receipt_unverifiable",
         }
     }
 
@@ -126,7 +140,9 @@ impl GateError {
             GateError::Blob { code, .. } if *code == "blob_not_referenced" => 409,
             GateError::Blob { .. } => 422,
             GateError::Store(_) => 503,
-            GateError::StoredChainInvalid { .. } => 500,
+            GateError::StoredChainInvalid { .. } | GateError::StoredReceiptUnverifiable { .. } => {
+                500
+            }
         }
     }
 
@@ -195,6 +211,7 @@ pub struct Gate {
     pub(crate) registry: Registry,
     pub(crate) cloud_key: SigningKey,
     pub(crate) cloud_name: String,
+    pub(crate) cloud_previous_keys: Vec<ed25519_dalek::VerifyingKey>,
     pub(crate) outbox: Option<Arc<Outbox>>,
     pub(crate) metrics: Arc<Metrics>,
     pub(crate) max_blob_bytes: u64,
@@ -216,11 +233,19 @@ impl Gate {
             registry,
             cloud_key,
             cloud_name,
+            cloud_previous_keys: Vec::new(),
             outbox,
             metrics,
             max_blob_bytes: u64::MAX,
             devices: std::sync::Mutex::new(HashMap::new()),
         }
+    }
+
+    /// Also accepts countersignatures by these cloud keys on stored checkpoints (an earlier
+    /// cloud key after a rotation, or another replica's).
+    pub fn with_cloud_previous_keys(mut self, keys: Vec<ed25519_dalek::VerifyingKey>) -> Self {
+        self.cloud_previous_keys = keys;
+        self
     }
 
     /// Refuses blob uploads longer than `n` bytes (`blob_too_large`).
@@ -240,15 +265,6 @@ impl Gate {
         }
         let mut map = self.devices.lock().expect("device map lock");
         Ok(map.entry(device.to_owned()).or_default().clone())
-    }
-
-    /// Drops the cached state of a device; the next use re-reads the store.
-    pub(crate) fn invalidate(&self, device: &str) -> Result<(), GateError> {
-        let slot = self.slot(device)?;
-        if let Ok(mut guard) = slot.try_lock() {
-            *guard = None;
-        }
-        Ok(())
     }
 
     /// Rebuilds a device's verifier state from the stored records.
@@ -289,7 +305,60 @@ impl Gate {
         Ok(v)
     }
 
-    /// Runs `f` with the device's (loaded) verifier state.
+    /// Appends to `v` the records stored after its head (by another replica), verifying them
+    /// as on load. Returns how many were added.
+    async fn catch_up(&self, device: &str, v: &mut ChainVerifier) -> Result<u64, GateError> {
+        let invalid = |error: ChainError| GateError::StoredChainInvalid {
+            device: device.to_owned(),
+            error: Box::new(error),
+        };
+        let prefix = layout::records_prefix(device);
+        let mut after = v
+            .next_sequence()
+            .checked_sub(1)
+            .map(|last| layout::record(device, last));
+        let mut added = 0;
+        loop {
+            let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
+            let Some(last) = keys.last().cloned() else {
+                break;
+            };
+            for key in &keys {
+                let bytes =
+                    self.store.get(key).await?.ok_or_else(|| {
+                        StoreError::Backend(format!("{key} listed but not readable"))
+                    })?;
+                v.push(&bytes, &NoBlobs).map_err(invalid)?;
+                added += 1;
+            }
+            after = Some(last);
+        }
+        v.flush().map_err(invalid)?;
+        if added > 0 {
+            self.metrics
+                .add("eds_device_state_catch_up_records_total", added);
+        }
+        Ok(added)
+    }
+
+    /// Makes the slot's state current with the store: loads it, or catches it up. A failed
+    /// catch-up leaves the slot empty (reloaded next time), never half-updated.
+    async fn refresh(
+        &self,
+        device: &str,
+        state: &mut Option<ChainVerifier>,
+    ) -> Result<(), GateError> {
+        match state.take() {
+            None => *state = Some(self.load(device).await?),
+            Some(mut v) => {
+                self.catch_up(device, &mut v).await?;
+                *state = Some(v);
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs `f` with the device's verifier state, current with the store.
     pub(crate) async fn with_state<T>(
         &self,
         device: &str,
@@ -297,9 +366,7 @@ impl Gate {
     ) -> Result<T, GateError> {
         let slot = self.slot(device)?;
         let mut guard = slot.lock().await;
-        if guard.is_none() {
-            *guard = Some(self.load(device).await?);
-        }
+        self.refresh(device, &mut guard).await?;
         Ok(f(guard.as_ref().expect("loaded")))
     }
 
@@ -318,10 +385,10 @@ impl Gate {
         let mut result = self.submit_locked(device, body, &mut guard).await;
         if matches!(&result, Err(GateError::Rejected(e)) if e.code() == "sequence_gap") {
             // Another replica may have stored the next records in between (this replica's state
-            // is stale): if the store holds the next expected record, re-read it once.
+            // is stale): if the store holds the next expected record, catch up and retry once.
             let next = guard.as_ref().map_or(0, |v| v.next_sequence());
             if self.store.exists(&layout::record(device, next)).await? {
-                *guard = Some(self.load(device).await?);
+                self.refresh(device, &mut guard).await?;
                 result = self.submit_locked(device, body, &mut guard).await;
             }
         }
@@ -385,6 +452,24 @@ impl Gate {
                         found: record.body.device_id.to_string(),
                     },
                 })));
+            }
+            if let Some(b) = record
+                .body
+                .blobs
+                .iter()
+                .find(|b| b.length > self.max_blob_bytes)
+            {
+                // Refused before anything is stored: accepting the record would leave a blob
+                // this server can never take. Raise `limits.max_blob_bytes` and re-send.
+                return Err(GateError::Blob {
+                    code: "blob_too_large",
+                    message: format!(
+                        "record #{index} (sequence {seq}) references blob {:?} of {} bytes, above this server's limit of {}",
+                        b.name.as_str(),
+                        b.length,
+                        self.max_blob_bytes
+                    ),
+                });
             }
             let hash = record_hash(bytes);
             if seq < next.next_sequence() && next.record_hashes()[seq as usize] == hash {

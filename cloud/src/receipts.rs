@@ -7,7 +7,7 @@
 use bytes::Bytes;
 use eds_shared::bundle::device_origin;
 use eds_shared::merkle;
-use eds_shared::note_sig::{add_signature, verify_checkpoint, NoteVerifier};
+use eds_shared::note_sig::{add_signature, verify_checkpoint, verify_note, NoteVerifier};
 use serde::Serialize;
 
 use crate::gate::{Gate, GateError};
@@ -54,6 +54,13 @@ fn cp_err(code: &'static str, message: String) -> GateError {
     GateError::Checkpoint { code, message }
 }
 
+fn records_missing(size: u64, stored: usize) -> GateError {
+    cp_err(
+        "records_missing",
+        format!("checkpoint covers {size} records, {stored} are stored: push the records first"),
+    )
+}
+
 impl Gate {
     /// Verifies a device checkpoint against the stored chain, countersigns and stores it.
     pub async fn countersign(&self, device: &str, signed: &str) -> Result<Receipt, GateError> {
@@ -63,39 +70,43 @@ impl Gate {
                 (v.signing_keys().to_vec(), v.record_hashes().to_vec())
             })
             .await?;
-        let verifiers: Vec<NoteVerifier> = keys
-            .into_iter()
-            .filter_map(|k| NoteVerifier::new(origin.clone(), k).ok())
-            .collect();
-        let cp = verify_checkpoint(signed, &verifiers).map_err(|e| {
-            cp_err(
-                "checkpoint_invalid",
-                format!("checkpoint is not signed by a key of {device:?}'s chain: {e}"),
-            )
-        })?;
+        let note_verifiers = |keys: Vec<ed25519_dalek::VerifyingKey>| -> Vec<NoteVerifier> {
+            keys.into_iter()
+                .filter_map(|k| NoteVerifier::new(origin.clone(), k).ok())
+                .collect()
+        };
+        let cp = match verify_checkpoint(signed, &note_verifiers(keys)) {
+            Ok(cp) => cp,
+            Err(e) => {
+                // Signed by a registered key the stored chain does not reach yet (no records
+                // stored, or a rotation not pushed)? Then the records are what is missing.
+                let registered: Vec<_> = self
+                    .registry
+                    .replay_trust(device)
+                    .map(|t| t.iter().map(|(_, (k, _))| *k).collect())
+                    .unwrap_or_default();
+                match verify_checkpoint(signed, &note_verifiers(registered)) {
+                    Ok(cp) if cp.size() > hashes.len() as u64 => {
+                        return Err(records_missing(cp.size(), hashes.len()))
+                    }
+                    _ => {
+                        return Err(cp_err(
+                            "checkpoint_invalid",
+                            format!("checkpoint is not signed by a key of {device:?}'s chain: {e}"),
+                        ))
+                    }
+                }
+            }
+        };
         if cp.origin() != origin {
             return Err(cp_err(
                 "checkpoint_invalid",
                 format!("origin {:?} is not {origin:?}", cp.origin()),
             ));
         }
-        let mut hashes = hashes;
-        if cp.size() > hashes.len() as u64 {
-            // This replica's state may be stale: re-read the store once.
-            self.invalidate(device)?;
-            hashes = self
-                .with_state(device, |v| v.record_hashes().to_vec())
-                .await?;
-        }
         let n = hashes.len() as u64;
         if cp.size() > n {
-            return Err(cp_err(
-                "records_missing",
-                format!(
-                    "checkpoint covers {} records, {n} are stored: push the records first",
-                    cp.size()
-                ),
-            ));
+            return Err(records_missing(cp.size(), hashes.len()));
         }
         if cp.size() == 0 {
             return Err(cp_err(
@@ -121,7 +132,7 @@ impl Gate {
         if let Some(stored) = self.store.get(&key).await? {
             // Already countersigned (a re-sent checkpoint or receipt): answer with the stored one.
             let text = String::from_utf8_lossy(&stored).into_owned();
-            return Ok(self.receipt(device, cp.size(), root, text));
+            return self.receipt(device, cp.size(), root, text);
         }
         let cosigned = add_signature(signed, &self.cloud_name, &self.cloud_key)
             .map_err(|e| cp_err("checkpoint_invalid", e.to_string()))?;
@@ -135,18 +146,38 @@ impl Gate {
             .await?
             .map(|b| String::from_utf8_lossy(&b).into_owned());
         self.metrics.inc("eds_checkpoints_countersigned_total");
-        Ok(self.receipt(device, cp.size(), root, stored.unwrap_or(cosigned)))
+        self.receipt(device, cp.size(), root, stored.unwrap_or(cosigned))
     }
 
-    fn receipt(&self, device: &str, size: u64, root: [u8; 32], checkpoint: String) -> Receipt {
-        Receipt {
+    /// The receipt for a stored countersigned note, naming the cloud key whose signature it
+    /// carries: this replica's key, or one of `cloud_previous_keys` (an earlier key, or another
+    /// replica's) when the note was countersigned before or elsewhere.
+    fn receipt(
+        &self,
+        device: &str,
+        size: u64,
+        root: [u8; 32],
+        checkpoint: String,
+    ) -> Result<Receipt, GateError> {
+        let own = self.cloud_key.verifying_key();
+        let signer = std::iter::once(own)
+            .chain(self.cloud_previous_keys.iter().copied())
+            .find(|k| {
+                NoteVerifier::new(self.cloud_name.clone(), *k)
+                    .is_ok_and(|v| verify_note(&checkpoint, &[v]).is_ok())
+            })
+            .ok_or_else(|| GateError::StoredReceiptUnverifiable {
+                device: device.to_owned(),
+                size,
+            })?;
+        Ok(Receipt {
             device_id: device.to_owned(),
             size,
             root: hex::encode(root),
             checkpoint,
-            cloud_public_key: hex::encode(self.cloud_key.verifying_key().as_bytes()),
+            cloud_public_key: hex::encode(signer.as_bytes()),
             cloud_name: self.cloud_name.clone(),
-        }
+        })
     }
 
     /// The latest stored countersigned checkpoint with size at most `max_size`.

@@ -20,8 +20,9 @@ use crate::store::{local::LocalStore, s3::S3Store, ObjectStore};
 pub struct Service {
     /// The router's state.
     pub state: AppState,
-    /// The outbox, when any sink is configured.
-    pub outbox: Option<Arc<Outbox>>,
+    /// The flag outbox: always there, so flags are queued even while no sink is configured;
+    /// its publisher runs only when one is.
+    pub outbox: Arc<Outbox>,
 }
 
 /// Opens the configured store.
@@ -77,21 +78,30 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
     let cloud_key = load_or_create_key(&config.cloud_key)?;
     let metrics = Arc::new(Metrics::default());
     let sinks = sinks_from_config(&config.flags).await;
-    let outbox = if sinks.is_empty() {
-        None
-    } else {
-        Some(Arc::new(Outbox::new(store.clone(), sinks)))
-    };
+    if sinks.is_empty() {
+        tracing::warn!(
+            "no flag sink configured: flags are kept in the outbox until a replica with a sink runs"
+        );
+    }
+    // Always an outbox, so a flag stored while no sink is configured is queued, not dropped.
+    let outbox = Arc::new(Outbox::new(store.clone(), sinks));
+    let previous_keys = config
+        .cloud_previous_keys
+        .iter()
+        .map(|k| eds_shared::keys::parse_public_key(k))
+        .collect::<Result<Vec<_>, _>>()
+        .context("cloud_previous_keys")?;
     let gate = Arc::new(
         Gate::new(
             store,
             registry,
             cloud_key,
             config.cloud_name.clone(),
-            outbox.clone(),
+            Some(outbox.clone()),
             metrics,
         )
-        .with_max_blob_bytes(config.limits.max_blob_bytes),
+        .with_max_blob_bytes(config.limits.max_blob_bytes)
+        .with_cloud_previous_keys(previous_keys),
     );
     Ok(Service {
         state: AppState {
@@ -106,8 +116,9 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
 /// Serves until Ctrl-C or SIGTERM.
 pub async fn serve(config: Config) -> anyhow::Result<()> {
     let service = build(&config).await?;
-    if let Some(outbox) = &service.outbox {
-        outbox
+    if !service.outbox.sinks().is_empty() {
+        service
+            .outbox
             .clone()
             .spawn(Duration::from_secs(config.flags.retry_interval_secs.max(1)));
     }

@@ -328,16 +328,58 @@ async fn rejections_have_stable_codes_and_write_nothing() {
 
     // Body limits.
     let big = vec![0u8; (1 << 20) + 10];
-    let (s, _) = call(&app, "POST", &post("robot-7"), big).await;
-    assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
-    let (s, _) = call(
+    let (s, v) = json(&app, "POST", &post("robot-7"), big).await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::PAYLOAD_TOO_LARGE, "body_too_large")
+    );
+    let (s, v) = json(
         &app,
         "POST",
         "/v1/devices/robot-7/checkpoints",
         vec![b'a'; 70_000],
     )
     .await;
-    assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::PAYLOAD_TOO_LARGE, "body_too_large")
+    );
+    // The extractors' own rejections carry the envelope too.
+    let (s, v) = json(&app, "GET", "/v1/devices/robot-7/proof?sequence=x", vec![]).await;
+    assert_eq!((s, err_code(&v)), (StatusCode::BAD_REQUEST, "bad_request"));
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("sequence"),
+        "{v}"
+    );
+    let (s, v) = json(&app, "GET", "/v1/nothing-here", vec![]).await;
+    assert_eq!((s, err_code(&v)), (StatusCode::NOT_FOUND, "no_such_route"));
+    let (s, v) = json(&app, "DELETE", "/v1/devices/robot-7/head", vec![]).await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed")
+    );
+    let (s, v) = json(
+        &app,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        vec![0xff, 0xfe, 0x00],
+    )
+    .await;
+    assert_eq!((s, err_code(&v)), (StatusCode::BAD_REQUEST, "bad_request"));
+
+    // A record referencing a blob above the server's limit is refused before it is stored.
+    let mut huge = Device::new("robot-8", 8);
+    huge.append(RecordKind::Report, &[&vec![1u8; (1 << 20) + 1]], b"");
+    let (s, v) = json(&app, "POST", &post("robot-8"), batch(&huge, 0..1)).await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (StatusCode::PAYLOAD_TOO_LARGE, "blob_too_large")
+    );
+    assert!(store
+        .list("records/robot-8/", None, 10)
+        .await
+        .unwrap()
+        .is_empty());
 
     // Blobs: unreferenced, out of range, wrong content, bad hash.
     let stray = hex::encode([7u8; 32]);
@@ -487,4 +529,190 @@ async fn replicas_share_the_store_and_receipts_are_idempotent() {
         2
     );
     assert!(store.list("records/", None, 10).await.unwrap().is_empty());
+}
+
+/// The store is the source of truth for reads too: a replica that loaded a device's state
+/// before another replica stored records serves the new head, proof, bundle and receipt; a
+/// checkpoint for a device with nothing stored is `records_missing`.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_stale_replica_reads_what_another_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = five_records();
+    let a = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let b = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let (s, v) = json(
+        &b,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(2).into_bytes(),
+    )
+    .await;
+    assert_eq!((s, err_code(&v)), (StatusCode::CONFLICT, "records_missing"));
+    let (s, _) = json(&b, "GET", "/v1/devices/robot-7/head", vec![]).await;
+    assert_eq!(s, StatusCode::NOT_FOUND);
+    let (s, v) = json(&a, "POST", "/v1/devices/robot-7/records", batch(&d, 0..5)).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    upload_blobs(&a, &d, 40_000).await;
+
+    let (s, v) = json(&b, "GET", "/v1/devices/robot-7/head", vec![]).await;
+    assert_eq!((s, v["records"].as_u64()), (StatusCode::OK, Some(5)), "{v}");
+    let (s, v) = json(&b, "GET", "/v1/devices/robot-7/proof?sequence=4", vec![]).await;
+    assert_eq!(
+        (s, v["tree_size"].as_u64()),
+        (StatusCode::OK, Some(5)),
+        "{v}"
+    );
+    let (s, v) = json(
+        &b,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let (s, tar) = call(&b, "GET", "/v1/devices/robot-7/bundle", vec![]).await;
+    assert_eq!(s, StatusCode::OK);
+    let out = tempfile::tempdir().unwrap();
+    tar::Archive::new(tar.as_slice())
+        .unpack(out.path())
+        .unwrap();
+    let mut trust = TrustedKeys::new();
+    trust.insert(d.key.verifying_key(), KeyStatus::Active);
+    let report = eds_shared::bundle::verify_bundle(&out.path().join("bundle"), &trust).unwrap();
+    assert!(report.valid, "{:?}", report.failure);
+    assert_eq!(
+        (report.records_verified, report.checkpoint_size),
+        (5, Some(5))
+    );
+}
+
+/// A blob whose chunks all arrived but that was never joined (the replica died between its
+/// last chunk and the join) is completed by the next status request, on any replica; chunks
+/// deleted by a concurrent join are not mistaken for bad content.
+#[tokio::test(flavor = "multi_thread")]
+async fn an_upload_left_unjoined_is_completed_by_the_next_status_request() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = five_records();
+    let gate = local_gate(dir.path(), &[d.registry_entry("active")]);
+    let store = gate.store().clone();
+    let app = router(gate);
+    let (s, _) = json(&app, "POST", "/v1/devices/robot-7/records", batch(&d, 0..5)).await;
+    assert_eq!(s, StatusCode::OK);
+    let blob = d.blobs.iter().max_by_key(|b| b.len()).unwrap();
+    let hash = eds_shared::sign::blob_hash(blob);
+    // Every chunk stored as the chunk route stores them, but no join ran.
+    for (i, part) in blob.chunks(40_000).enumerate() {
+        let off = (i * 40_000) as u64;
+        store
+            .put_if_absent(
+                &eds_cloud::layout::upload_chunk(&hash, off, part.len() as u64),
+                bytes::Bytes::copy_from_slice(part),
+                eds_cloud::store::ObjectClass::State,
+            )
+            .await
+            .unwrap();
+    }
+    let h = hex::encode(hash);
+    let other = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let (s, v) = json(&other, "GET", &format!("/v1/blobs/{h}"), vec![]).await;
+    assert_eq!(
+        (s, v["complete"].as_bool()),
+        (StatusCode::OK, Some(true)),
+        "{v}"
+    );
+    let (s, content) = call(&app, "GET", &format!("/v1/blobs/{h}/content"), vec![]).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(&content, blob);
+    assert!(store
+        .list(&eds_cloud::layout::upload_prefix(&hash), None, 10)
+        .await
+        .unwrap()
+        .is_empty());
+}
+
+/// Receipts name the cloud key that actually countersigned them: a note countersigned under
+/// an earlier cloud key is served with that key when it is listed in `cloud_previous_keys`,
+/// and refused as unverifiable when it is not.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_receipt_names_the_key_that_countersigned_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = five_records();
+    let old = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let (s, _) = json(&old, "POST", "/v1/devices/robot-7/records", batch(&d, 0..5)).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, r) = json(
+        &old,
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{r}");
+    let old_key = ed25519_dalek::SigningKey::from_bytes(&[0xc1; 32]).verifying_key();
+    assert_eq!(r["cloud_public_key"], hex::encode(old_key.as_bytes()));
+
+    let rotated = |previous: Vec<ed25519_dalek::VerifyingKey>| {
+        let store: std::sync::Arc<dyn eds_cloud::store::ObjectStore> =
+            std::sync::Arc::new(eds_cloud::store::local::LocalStore::open(dir.path()).unwrap());
+        router(std::sync::Arc::new(
+            eds_cloud::gate::Gate::new(
+                store,
+                eds_cloud::registry::Registry::from_devices(&[d.registry_entry("active")]).unwrap(),
+                ed25519_dalek::SigningKey::from_bytes(&[0xc2; 32]),
+                "edgesentry/cloud/test".into(),
+                None,
+                std::sync::Arc::new(eds_cloud::metrics::Metrics::default()),
+            )
+            .with_cloud_previous_keys(previous),
+        ))
+    };
+    let (s, v) = json(
+        &rotated(vec![]),
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
+    assert_eq!(
+        (s, err_code(&v)),
+        (
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "stored_receipt_unverifiable"
+        )
+    );
+    let (s, v) = json(
+        &rotated(vec![old_key]),
+        "POST",
+        "/v1/devices/robot-7/checkpoints",
+        d.checkpoint(5).into_bytes(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    assert_eq!(v["cloud_public_key"], hex::encode(old_key.as_bytes()));
+    assert_eq!(v["checkpoint"], r["checkpoint"]);
+}
+
+/// With no flag sink configured, a stored flag still waits in the durable outbox.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_flag_stored_without_any_sink_waits_in_the_outbox() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut d = Device::new("robot-7", 7);
+    d.flag(22.0);
+    let config = eds_cloud::config::Config::parse(&format!(
+        "cloud_key = {:?}\n[store]\nkind = \"local\"\ndir = {:?}\n[[devices]]\nid = \"robot-7\"\nkeys = [{{ public_key = \"{}\", status = \"active\" }}]\n",
+        dir.path().join("cloud.key").display().to_string(),
+        dir.path().join("store").display().to_string(),
+        d.pubkey_hex()
+    ))
+    .unwrap();
+    let service = eds_cloud::server::build(&config).await.unwrap();
+    let store = service.state.gate.store().clone();
+    let app = eds_cloud::api::app(service.state);
+    let (s, v) = json(&app, "POST", "/v1/devices/robot-7/records", batch(&d, 0..1)).await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    let key = eds_cloud::layout::outbox(&d.records[0].hash);
+    assert!(store.get(&key).await.unwrap().is_some(), "{key} missing");
+    // A publisher pass without sinks keeps it.
+    service.outbox.run_once().await.unwrap();
+    assert!(store.get(&key).await.unwrap().is_some(), "{key} dropped");
 }

@@ -217,13 +217,11 @@ fn an_equivocating_device_racing_on_two_replicas_keeps_one_chain_and_the_evidenc
     assert_eq!(again.json["error"]["code"], "equivocation");
 }
 
-/// A replica must serve what another replica stored: the bucket is the source of truth. Today a
-/// replica keeps the chain state it loaded (its cache is dropped only when one of its own
-/// writes finds a key taken), so after records arrive through replica two, replica one still
-/// answers `404 no_records` for the head and the bundle, and refuses the device's checkpoint
-/// (`422 checkpoint_invalid`): behind a load balancer a device can then not get its receipt.
+/// A replica must serve what another replica stored: the bucket is the source of truth. Replica
+/// one loads the device's (empty) state first; after records arrive through replica two it must
+/// answer the head with them and countersign the device's checkpoint, so that behind a load
+/// balancer a device always gets its receipt.
 #[test]
-#[ignore = "eds-cloud bug: a replica serves its stale cached chain state (reported; cloud/ is not ours to fix)"]
 fn a_replica_serves_what_another_replica_stored() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();

@@ -256,6 +256,10 @@ impl Outbox {
         let _pass = self.pass.lock().await;
         self.metrics.passes.fetch_add(1, Ordering::Relaxed);
         let mut stats = DeliveryStats::default();
+        if self.sinks.is_empty() {
+            // Nothing can deliver: keep every entry for a replica that has sinks.
+            return Ok(stats);
+        }
         // Sinks that failed retriably in this pass: not tried again until the next pass.
         let mut down: HashSet<&'static str> = HashSet::new();
         let mut after: Option<String> = None;
