@@ -1,5 +1,6 @@
 //! The ingest service SIGKILLed in the middle of a push: the push fails (exit 2, no answer),
-//! the service restarts on the same local WORM store, and the push run again completes. In the
+//! the service restarts on the same store (the local WORM directory, and an Object Lock bucket
+//! on the moto server), and the push run again completes. In the
 //! end the cloud holds every record exactly once, its head is the ledger's last record, and
 //! its evidence bundle verifies.
 
@@ -22,15 +23,29 @@ fn blob(i: u64) -> Option<Vec<u8>> {
 
 #[test]
 fn a_push_cut_by_a_killed_server_completes_after_the_restart() {
+    killed_mid_push_then_resumed(false);
+}
+
+#[test]
+fn a_push_cut_by_a_killed_server_completes_after_the_restart_on_s3() {
+    killed_mid_push_then_resumed(true);
+}
+
+fn killed_mid_push_then_resumed(s3: bool) {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let db = dir.join("ledger");
     let key = eds_shared::keys::generate();
     let hashes = build_ledger(&db, &key, DEVICE, RECORDS, "restart", blob);
+    let store = if s3 {
+        s3_store(&unique_name("restart"))
+    } else {
+        local_store(&dir.join("store"))
+    };
     let config = write_config(
         &dir.join("cloud.toml"),
         &dir.join("cloud.key"),
-        &local_store(&dir.join("store")),
+        &store,
         &[(DEVICE, &pubkey_hex(&key))],
         "",
     );
@@ -94,10 +109,12 @@ fn a_push_cut_by_a_killed_server_completes_after_the_restart() {
         head["record_hash"],
         hex::encode(hashes[RECORDS as usize - 1])
     );
-    let files = std::fs::read_dir(dir.join("store/records").join(DEVICE))
-        .unwrap()
-        .count() as u64;
-    assert_eq!(files, RECORDS, "one object per record in the store");
+    if !s3 {
+        let files = std::fs::read_dir(dir.join("store/records").join(DEVICE))
+            .unwrap()
+            .count() as u64;
+        assert_eq!(files, RECORDS, "one object per record in the store");
+    }
 
     let bundle = fetch_bundle(&cloud.url, DEVICE, &dir.join("download"));
     let (code, verdict) = eds_verify(&bundle, &pubkey_hex(&key));
