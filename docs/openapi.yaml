@@ -12,12 +12,12 @@ info:
     that it re-verifies on every record. Put it behind whatever access control the
     deployment needs.
 
-    Errors raised by the service are JSON, `{"error": {"code", "message", "index"?,
-    "sequence"?}}`, with a stable `code`. Requests that fail before they reach the service
-    logic (a path segment or query parameter that does not parse, a body that is not UTF-8
-    where text is expected, a body above the route's size limit) are answered by the HTTP
-    framework with a one-line `text/plain` message and no code; they are listed below as
-    `text/plain` responses.
+    Every error is JSON, `{"error": {"code", "message", "index"?, "sequence"?}}`, with a
+    stable `code`, including requests that fail before they reach the service logic: a path
+    segment or query parameter that does not parse or a body that is not UTF-8 where text is
+    expected (`400 bad_request`), a body above the route's size limit (`413
+    body_too_large`), an unknown path (`404 no_such_route`), a wrong method (`405
+    method_not_allowed`).
 
     The request `Content-Type` is not checked by any route; the media types below are the
     ones clients should send.
@@ -68,16 +68,13 @@ paths:
           description: |
             JSON: the body is not a well-formed record stream (`truncated`, `malformed`,
             `trailing_bytes`; `index` is the position of the offending frame, 0 for problems
-            of the stream header). text/plain: the `device` path segment is not valid UTF-8.
+            of the stream header); `bad_request`: the `device` path segment is not valid UTF-8.
           content:
             application/json:
               schema:
                 allOf:
                   - $ref: '#/components/schemas/Error'
                   - $ref: '#/components/schemas/DecodeErrorCodes'
-            text/plain:
-              schema:
-                $ref: '#/components/schemas/PlainText'
         '404':
           $ref: '#/components/responses/UnknownDevice'
         '409':
@@ -218,9 +215,9 @@ paths:
         '400':
           description: The body is not valid UTF-8, or the `device` path segment is not.
           content:
-            text/plain:
+            application/json:
               schema:
-                $ref: '#/components/schemas/PlainText'
+                $ref: '#/components/schemas/Error'
         '404':
           $ref: '#/components/responses/UnknownDevice'
         '409':
@@ -440,16 +437,13 @@ paths:
         '413':
           description: |
             JSON `blob_too_large`: the referencing record states a length above
-            `limits.max_blob_bytes`. text/plain: the chunk is above `limits.max_chunk_bytes`.
+            `limits.max_blob_bytes`; `body_too_large`: the chunk is above `limits.max_chunk_bytes`.
           content:
             application/json:
               schema:
                 allOf:
                   - $ref: '#/components/schemas/Error'
                   - $ref: '#/components/schemas/BlobTooLargeCode'
-            text/plain:
-              schema:
-                $ref: '#/components/schemas/PlainText'
         '422':
           description: |
             `invalid_hash` (the path is not 64 hex digits), `chunk_out_of_range` (the chunk
@@ -585,17 +579,17 @@ components:
       description: |
         A path segment or query parameter does not parse (not UTF-8, not an unsigned 64-bit
         integer, a required parameter missing, a parameter given twice). Answered by the
-        HTTP framework: a one-line message, no error code.
+        HTTP framework: `bad_request`, the message is the framework's one-line text.
       content:
-        text/plain:
+        application/json:
           schema:
-            $ref: '#/components/schemas/PlainText'
+            $ref: '#/components/schemas/Error'
     BodyTooLarge:
-      description: The body is above the route's size limit (a one-line message, no error code).
+      description: '`body_too_large`: the body is above the route''s size limit.'
       content:
-        text/plain:
+        application/json:
           schema:
-            $ref: '#/components/schemas/PlainText'
+            $ref: '#/components/schemas/Error'
     UnknownDevice:
       description: '`unknown_device`: the device is not in the registry.'
       content:
@@ -648,13 +642,9 @@ components:
       description: 32 bytes as 64 lower-case hex digits.
       pattern: '^[0-9a-f]{64}$'
 
-    PlainText:
-      type: string
-      description: A human-readable one-line message.
-
     Error:
       type: object
-      description: The error envelope of every error the service itself raises.
+      description: The error envelope of every error response.
       required: [error]
       additionalProperties: false
       properties:
@@ -696,6 +686,13 @@ components:
                 - no_such_blob
                 - storage_unavailable
                 - stored_chain_invalid
+                - stored_receipt_unverifiable
+                - bad_request
+                - body_too_large
+                - no_such_route
+                - method_not_allowed
+                - unsupported_media_type
+                - internal
             message:
               type: string
               description: Human-readable details; not stable. Generic for 5xx.
