@@ -1,4 +1,5 @@
-//! EdgeSentry formats: the signed ledger record, record streams, signed notes and checkpoints.
+//! EdgeSentry formats: the signed ledger record, record streams, signed notes and checkpoints,
+//! and the compact uplink frames (VDES flag frame, AIS beacon).
 //!
 //! This crate defines bytes and nothing else: canonical, deterministic encodings and bounded,
 //! total decoders (every length is checked before it is used, trailing bytes are rejected, no
@@ -9,6 +10,7 @@
 pub mod checkpoint;
 mod codec;
 mod error;
+pub mod frames;
 pub mod note;
 pub mod record;
 pub mod stream;

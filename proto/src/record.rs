@@ -106,7 +106,7 @@ pub struct InvalidField {
     pub reason: String,
 }
 
-fn invalid(field: &'static str, reason: impl Into<String>) -> InvalidField {
+pub(crate) fn invalid(field: &'static str, reason: impl Into<String>) -> InvalidField {
     InvalidField {
         field,
         reason: reason.into(),
@@ -137,7 +137,7 @@ impl std::fmt::Display for DeviceId {
     }
 }
 
-fn check_device_id(b: &[u8]) -> Result<(), InvalidField> {
+pub(crate) fn check_device_id(b: &[u8]) -> Result<(), InvalidField> {
     const F: &str = "device_id";
     if b.is_empty() || b.len() > 64 {
         return Err(invalid(F, format!("length {} not in 1..=64", b.len())));
@@ -510,7 +510,10 @@ impl RecordBody {
 
 /// Reads a one-byte-length-prefixed field that must be ASCII or UTF-8 text. Character rules are
 /// checked by the caller; here only UTF-8 validity.
-fn short_str<'a>(r: &mut Reader<'a>, field: &'static str) -> Result<&'a str, DecodeError> {
+pub(crate) fn short_str<'a>(
+    r: &mut Reader<'a>,
+    field: &'static str,
+) -> Result<&'a str, DecodeError> {
     let at = r.pos();
     let len = r.u8(field)? as usize;
     let b = r.take(len, field)?;
