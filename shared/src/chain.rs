@@ -380,6 +380,22 @@ impl ChainVerifier {
         &self.used_keys
     }
 
+    /// The keys that may sign a statement about this chain's record at `sequence` (a flag
+    /// frame, say): the trusted set with its revocations, plus every key a rotation record
+    /// accepted so far introduced, with the keys retired by a rotation below `sequence` marked
+    /// revoked (a key retired at sequence `r` signed up to and including `r`).
+    pub fn trusted_keys_at(&self, sequence: u64) -> TrustedKeys {
+        let mut keys = self.trust.clone();
+        for (id, at) in &self.retired {
+            if sequence > *at {
+                if let Some((key, _)) = keys.get(id) {
+                    keys.insert(key, KeyStatus::Revoked);
+                }
+            }
+        }
+        keys
+    }
+
     /// Hash of the last accepted record.
     pub fn head_hash(&self) -> Option<Hash> {
         self.hashes.last().copied()

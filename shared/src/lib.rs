@@ -7,10 +7,12 @@
 //! - [`merkle`]: the RFC 6962 Merkle tree over record hashes, inclusion and consistency proofs.
 //! - [`note_sig`]: C2SP signed notes and tlog checkpoints.
 //! - [`bundle`]: the evidence bundle directory (write and verify).
+//! - [`frames`]: the uplink frames: device tags, signed flag frames, beacons from records.
 #![forbid(unsafe_code)]
 
 pub mod bundle;
 pub mod chain;
+pub mod frames;
 pub mod keys;
 pub mod merkle;
 pub mod note_sig;
