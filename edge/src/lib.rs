@@ -8,3 +8,4 @@
 
 pub mod ledger;
 pub mod push;
+pub mod uplink;
