@@ -1,2 +1,5 @@
 pub mod clock;
+pub mod planner;
+pub mod profile;
 pub mod retry;
+pub mod shaper;

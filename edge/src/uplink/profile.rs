@@ -1,0 +1,835 @@
+//! Link profiles: what each kind of link carries, how fast, at what cost.
+//!
+//! A [`LinkProfile`] is plain data the planner and the shaper read. [`Profiles::builtin`] holds
+//! the seven links of DESIGN §5; [`Profiles::from_toml`] overrides fields of those or adds new
+//! links from a config file:
+//!
+//! ```toml
+//! [profiles.vdes-ter]          # partial override of a built-in
+//! effective_factor = 0.35
+//! chunk_bytes = 4096
+//!
+//! [profiles.harbour-lte]       # a new link gives every field (daily_budget_bytes is optional)
+//! rate_bps = 10_000_000
+//! effective_factor = 0.5
+//! latency_ms = 50
+//! chunk_bytes = 262144
+//! max_message_bytes = 1048576
+//! daily_budget_bytes = 1_000_000_000   # or "none"
+//! cost_per_mb = 0.5
+//! classes = ["flag-frame", "record-headers", "reports", "heatmaps", "bulk"]
+//! ```
+//!
+//! # Built-in profiles
+//!
+//! | name | rate_bps | factor | shaped B/s | latency | chunk | max message | budget/day | cost/MB | classes |
+//! |---|---|---|---|---|---|---|---|---|---|
+//! | `ethernet` | 100 000 000 | 0.9 | 11 250 000 | 1 ms | 4 MiB | 8 MiB | — | 0 | all but beacon |
+//! | `shore-wifi` | 20 000 000 | 0.6 | 1 500 000 | 5 ms | 1 MiB | 8 MiB | — | 0 | all but beacon |
+//! | `vdes-ter` | 307 200 | 0.4 | 15 360 | 300 ms | 8 KiB | 256 B | — | 0 | flag-frame, record-headers, reports, heatmaps |
+//! | `s-vdes` | 100 000 | 0.5 | 6 250 | 1500 ms | 4 KiB | 256 B | 20 MB | 10 | flag-frame, record-headers, reports |
+//! | `vsat` | 2 000 000 | 0.7 | 175 000 | 700 ms | 256 KiB | 1 MiB | 500 MB | 5 | all but beacon and bulk |
+//! | `starlink-maritime` | 50 000 000 | 0.6 | 3 750 000 | 60 ms | 1 MiB | 8 MiB | 5 GB | 2 | all but beacon |
+//! | `ais` | 9 600 | 0.2 | 240 | 2000 ms | 68 B | 68 B | — | 0 | beacon |
+//!
+//! Sources and assumptions, per link:
+//!
+//! - **ethernet** (drydock, berth): 100 Mbps nominal, below the 1 Gbps of most ports, because
+//!   the robot's side (USB adapters, shared switches) rarely does better; 0.9 for TCP, TLS and
+//!   HTTP overhead. The 8 MiB largest message is the ingest's default request body limit.
+//! - **shore-wifi**: 20 Mbps for an 802.11n/ac access point at berth distance; 0.6 because the
+//!   medium is shared and retried.
+//! - **vdes-ter** (VHF terrestrial VDES, ITU-R M.2092, ≤ ~35 nm from shore): 307.2 kbps raw on
+//!   a 100 kHz channel (76.8 / 153.6 kbps on 25 / 50 kHz: override `rate_bps`); DESIGN §5 plans
+//!   30–50 % effective, so 0.4. 300 ms: slot access and acknowledgement in the 1-minute TDMA
+//!   frame (assumption). 256 bytes is the largest single frame the planner relies on: the
+//!   compact signed flag frame (at most [`MAX_FLAG_FRAME_BYTES`] = 248 bytes) must fit one;
+//!   larger items are
+//!   fragmented by the VDES link layer into 8 KiB chunks. No bulk: "records, JSON reports, then
+//!   PNG".
+//! - **s-vdes** (satellite VDES, VDE-SAT): 100 kbps, the low end of DESIGN §5's satellite row;
+//!   with 0.5 for pass scheduling and forward error correction that is 50 kbps, the order of
+//!   the VDE-SAT downlink trials (assumption). 1500 ms for store-and-forward through a low
+//!   orbit pass. 20 MB/day and 10 per MB are placeholder tariffs (assumption); only records,
+//!   reports and flags go this way.
+//! - **vsat** (geostationary Ku-band): 2 Mbps of contracted upload; 0.7; 700 ms (≈ 600 ms of
+//!   geostationary round trip plus modem processing). 500 MB/day at 5 per MB (assumption);
+//!   no bulk.
+//! - **starlink-maritime** (low orbit): 50 Mbps nominal; 0.6 because the upload of a maritime
+//!   terminal is well below its download (override `rate_bps` for a measured terminal); 60 ms.
+//!   5 GB/day at 2 per MB (assumption).
+//! - **ais** (legacy, ITU-R M.1371): 9.6 kbps per channel; 0.2 because a station gets only a few
+//!   slots a minute; 2000 ms. Message 8 carries ≤ 121 bytes in 5 slots and in practice ≤ 68
+//!   bytes in 3, so chunk = largest message = 68 bytes: only the unsigned beacon fits.
+//!
+//! "All" never includes [`Class::Beacon`] on an IP link: a beacon is an AIS broadcast, and on
+//! any other link the signed flag frame goes instead. Costs are in the operator's currency per
+//! MB (10⁶ bytes); only their ratios matter. Budgets are in bytes (10⁶ per MB).
+
+use std::collections::BTreeMap;
+use std::fmt;
+
+use serde::de::{self, Visitor};
+use serde::{Deserialize, Deserializer, Serialize};
+
+pub use super::planner::Class;
+
+/// Length of an AIS beacon (`eds_proto::frames`): every link that carries [`Class::Beacon`]
+/// must carry a message this large in one piece.
+pub use eds_proto::frames::BEACON_LEN;
+/// Largest compact signed flag frame (`eds_proto::frames`): every link that carries
+/// [`Class::FlagFrame`] must carry a message this large in one piece.
+pub use eds_proto::frames::MAX_FLAG_FRAME_BYTES;
+
+/// The largest single frame of vdes-ter and s-vdes.
+const VDES_FRAME_BYTES: usize = 256;
+
+const KIB: usize = 1024;
+const MIB: usize = 1024 * 1024;
+
+/// One kind of link and how the uplink uses it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LinkProfile {
+    /// Name, e.g. `vdes-ter` (the key in `[profiles.NAME]`).
+    pub name: String,
+    /// Nominal bit rate, bits per second.
+    pub rate_bps: u64,
+    /// Share of the nominal rate that carries payload, in (0, 1].
+    pub effective_factor: f64,
+    /// One-way latency, milliseconds.
+    pub latency_ms: u32,
+    /// Blob chunk size, bytes (also the size to aim record batches at).
+    pub chunk_bytes: usize,
+    /// Largest single frame the link carries, bytes. Alert items are never split, so one larger
+    /// than this does not go over this link.
+    pub max_message_bytes: usize,
+    /// Bytes the link may carry per UTC day (below the alert classes); `None`: no limit.
+    pub daily_budget_bytes: Option<u64>,
+    /// Cost per MB (10⁶ bytes), in the operator's currency.
+    pub cost_per_mb: f64,
+    /// Payload classes the link carries.
+    pub classes: Vec<Class>,
+}
+
+impl LinkProfile {
+    /// The rate the shaper allows: `rate_bps × effective_factor / 8`, bytes per second.
+    pub fn shaped_rate_bytes_per_s(&self) -> f64 {
+        self.rate_bps as f64 * self.effective_factor / 8.0
+    }
+
+    /// Whether the link carries `class`.
+    pub fn carries(&self, class: Class) -> bool {
+        self.classes.contains(&class)
+    }
+
+    /// The built-in profile of that name.
+    pub fn builtin(name: &str) -> Option<LinkProfile> {
+        builtin_profiles().into_iter().find(|p| p.name == name)
+    }
+
+    /// Checks the rules every profile keeps: a name; `rate_bps > 0`; `effective_factor` in
+    /// (0, 1]; `chunk_bytes ≥ 1`; `max_message_bytes ≥ 1`; a cost ≥ 0; at least one class,
+    /// none twice; a link carrying flag frames carries [`MAX_FLAG_FRAME_BYTES`] in one frame,
+    /// one carrying beacons [`BEACON_LEN`];
+    /// and on an AIS-like link (one that carries only alert classes, which are never split)
+    /// `chunk_bytes ≤ max_message_bytes`.
+    pub fn validate(&self) -> Result<(), ProfileError> {
+        let invalid = |field: &'static str, reason: String| ProfileError::Invalid {
+            profile: self.name.clone(),
+            field,
+            reason,
+        };
+        if self.name.is_empty() {
+            return Err(invalid("name", "must not be empty".into()));
+        }
+        if self.rate_bps == 0 {
+            return Err(invalid("rate_bps", "must be greater than 0".into()));
+        }
+        if !(self.effective_factor > 0.0 && self.effective_factor <= 1.0) {
+            return Err(invalid(
+                "effective_factor",
+                format!("{} is not in (0, 1]", self.effective_factor),
+            ));
+        }
+        if self.chunk_bytes == 0 {
+            return Err(invalid("chunk_bytes", "must be at least 1".into()));
+        }
+        if self.max_message_bytes == 0 {
+            return Err(invalid("max_message_bytes", "must be at least 1".into()));
+        }
+        if !(self.cost_per_mb.is_finite() && self.cost_per_mb >= 0.0) {
+            return Err(invalid(
+                "cost_per_mb",
+                format!("{} is not a cost ≥ 0", self.cost_per_mb),
+            ));
+        }
+        if self.classes.is_empty() {
+            return Err(invalid("classes", "the link must carry some class".into()));
+        }
+        for (i, c) in self.classes.iter().enumerate() {
+            if self.classes[..i].contains(c) {
+                return Err(invalid("classes", format!("`{c}` is listed twice")));
+            }
+        }
+        for (class, need) in [
+            (Class::FlagFrame, MAX_FLAG_FRAME_BYTES),
+            (Class::Beacon, BEACON_LEN),
+        ] {
+            if self.carries(class) && self.max_message_bytes < need {
+                return Err(invalid(
+                    "max_message_bytes",
+                    format!(
+                        "{} is too small for a {class} ({need} bytes); \
+                         drop {class} from classes or raise it",
+                        self.max_message_bytes
+                    ),
+                ));
+            }
+        }
+        let alerts_only = self.classes.iter().all(|c| c.is_alert());
+        if alerts_only && self.chunk_bytes > self.max_message_bytes {
+            return Err(invalid(
+                "chunk_bytes",
+                format!(
+                    "{} exceeds max_message_bytes ({}) on a link that cannot split messages",
+                    self.chunk_bytes, self.max_message_bytes
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Why a profile set could not be read.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ProfileError {
+    /// The text is not TOML, or not a `[profiles.NAME]` document.
+    #[error("link profiles: {0}")]
+    Syntax(String),
+    /// A key that no profile has.
+    #[error(
+        "link profile `{profile}`: unknown key `{key}` (expected one of {})",
+        FIELDS.join(", ")
+    )]
+    UnknownKey {
+        /// The profile.
+        profile: String,
+        /// The key.
+        key: String,
+    },
+    /// A value of the wrong type or range for its key.
+    #[error("link profile `{profile}`: {message}")]
+    BadValue {
+        /// The profile.
+        profile: String,
+        /// What is wrong, naming the key.
+        message: String,
+    },
+    /// A new profile (not a built-in) left out a field.
+    #[error("link profile `{profile}` is new, so it must give `{field}`")]
+    Missing {
+        /// The profile.
+        profile: String,
+        /// The field.
+        field: &'static str,
+    },
+    /// A field breaks a rule of [`LinkProfile::validate`].
+    #[error("link profile `{profile}`: {field} {reason}")]
+    Invalid {
+        /// The profile.
+        profile: String,
+        /// The field.
+        field: &'static str,
+        /// The rule it breaks.
+        reason: String,
+    },
+}
+
+impl ProfileError {
+    /// A stable code: `syntax`, `unknown_key`, `bad_value`, `missing_field` or `invalid`.
+    pub fn code(&self) -> &'static str {
+        match self {
+            ProfileError::Syntax(_) => "syntax",
+            ProfileError::UnknownKey { .. } => "unknown_key",
+            ProfileError::BadValue { .. } => "bad_value",
+            ProfileError::Missing { .. } => "missing_field",
+            ProfileError::Invalid { .. } => "invalid",
+        }
+    }
+}
+
+/// The keys a `[profiles.NAME]` table may hold.
+pub const FIELDS: [&str; 8] = [
+    "rate_bps",
+    "effective_factor",
+    "latency_ms",
+    "chunk_bytes",
+    "max_message_bytes",
+    "daily_budget_bytes",
+    "cost_per_mb",
+    "classes",
+];
+
+/// A set of link profiles by name, in the order they were added (built-ins first, fastest
+/// first).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Profiles {
+    profiles: Vec<LinkProfile>,
+}
+
+impl Profiles {
+    /// The seven built-in profiles (see the module docs).
+    pub fn builtin() -> Profiles {
+        Profiles {
+            profiles: builtin_profiles(),
+        }
+    }
+
+    /// The built-ins with the overrides and additions of a TOML document applied.
+    pub fn from_toml(text: &str) -> Result<Profiles, ProfileError> {
+        let mut profiles = Profiles::builtin();
+        profiles.apply_toml(text)?;
+        Ok(profiles)
+    }
+
+    /// Applies a TOML document: each `[profiles.NAME]` table overrides the fields it names of an
+    /// existing profile, or adds a new profile (which must give every field but
+    /// `daily_budget_bytes`). Unknown keys are refused. Nothing changes unless the whole
+    /// document is valid.
+    pub fn apply_toml(&mut self, text: &str) -> Result<(), ProfileError> {
+        let file: ProfilesFile = toml::from_str(text).map_err(|e: toml::de::Error| {
+            let line = e.span().map(|span| {
+                let start = span.start.min(text.len());
+                1 + text.as_bytes()[..start]
+                    .iter()
+                    .filter(|&&b| b == b'\n')
+                    .count()
+            });
+            ProfileError::Syntax(match line {
+                Some(line) => format!("line {line}: {}", e.message().trim()),
+                None => e.message().trim().to_owned(),
+            })
+        })?;
+        let mut next = self.profiles.clone();
+        for (name, table) in file.profiles {
+            if let Some(key) = table.keys().find(|k| !FIELDS.contains(&k.as_str())) {
+                return Err(ProfileError::UnknownKey {
+                    profile: name,
+                    key: key.clone(),
+                });
+            }
+            let patch = ProfilePatch::from_table(&name, table)?;
+            let profile = match next.iter_mut().find(|p| p.name == name) {
+                Some(existing) => {
+                    patch.apply_to(existing);
+                    existing.clone()
+                }
+                None => {
+                    let profile = patch.into_new(name)?;
+                    next.push(profile.clone());
+                    profile
+                }
+            };
+            profile.validate()?;
+        }
+        self.profiles = next;
+        Ok(())
+    }
+
+    /// Adds a profile or replaces the one of the same name, after [`LinkProfile::validate`].
+    pub fn insert(&mut self, profile: LinkProfile) -> Result<(), ProfileError> {
+        profile.validate()?;
+        match self.profiles.iter_mut().find(|p| p.name == profile.name) {
+            Some(existing) => *existing = profile,
+            None => self.profiles.push(profile),
+        }
+        Ok(())
+    }
+
+    /// The profile of that name.
+    pub fn get(&self, name: &str) -> Option<&LinkProfile> {
+        self.profiles.iter().find(|p| p.name == name)
+    }
+
+    /// Every profile, in order.
+    pub fn iter(&self) -> impl Iterator<Item = &LinkProfile> {
+        self.profiles.iter()
+    }
+
+    /// Every name, in order.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.profiles.iter().map(|p| p.name.as_str())
+    }
+}
+
+impl Default for Profiles {
+    fn default() -> Self {
+        Profiles::builtin()
+    }
+}
+
+fn builtin_profiles() -> Vec<LinkProfile> {
+    use Class::*;
+    let ip_all = vec![FlagFrame, RecordHeaders, Reports, Heatmaps, Bulk];
+    let p = |name: &str,
+             rate_bps: u64,
+             effective_factor: f64,
+             latency_ms: u32,
+             chunk_bytes: usize,
+             max_message_bytes: usize,
+             daily_budget_bytes: Option<u64>,
+             cost_per_mb: f64,
+             classes: Vec<Class>| LinkProfile {
+        name: name.to_owned(),
+        rate_bps,
+        effective_factor,
+        latency_ms,
+        chunk_bytes,
+        max_message_bytes,
+        daily_budget_bytes,
+        cost_per_mb,
+        classes,
+    };
+    vec![
+        p(
+            "ethernet",
+            100_000_000,
+            0.9,
+            1,
+            4 * MIB,
+            8 * MIB,
+            None,
+            0.0,
+            ip_all.clone(),
+        ),
+        p(
+            "shore-wifi",
+            20_000_000,
+            0.6,
+            5,
+            MIB,
+            8 * MIB,
+            None,
+            0.0,
+            ip_all.clone(),
+        ),
+        p(
+            "vdes-ter",
+            307_200,
+            0.4,
+            300,
+            8 * KIB,
+            VDES_FRAME_BYTES,
+            None,
+            0.0,
+            vec![FlagFrame, RecordHeaders, Reports, Heatmaps],
+        ),
+        p(
+            "s-vdes",
+            100_000,
+            0.5,
+            1_500,
+            4 * KIB,
+            VDES_FRAME_BYTES,
+            Some(20_000_000),
+            10.0,
+            vec![FlagFrame, RecordHeaders, Reports],
+        ),
+        p(
+            "vsat",
+            2_000_000,
+            0.7,
+            700,
+            256 * KIB,
+            MIB,
+            Some(500_000_000),
+            5.0,
+            vec![FlagFrame, RecordHeaders, Reports, Heatmaps],
+        ),
+        p(
+            "starlink-maritime",
+            50_000_000,
+            0.6,
+            60,
+            MIB,
+            8 * MIB,
+            Some(5_000_000_000),
+            2.0,
+            ip_all,
+        ),
+        p("ais", 9_600, 0.2, 2_000, 68, 68, None, 0.0, vec![Beacon]),
+    ]
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProfilesFile {
+    #[serde(default)]
+    profiles: BTreeMap<String, toml::Table>,
+}
+
+/// The fields one `[profiles.NAME]` table gives.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProfilePatch {
+    rate_bps: Option<u64>,
+    effective_factor: Option<f64>,
+    latency_ms: Option<u32>,
+    chunk_bytes: Option<usize>,
+    max_message_bytes: Option<usize>,
+    #[serde(default, deserialize_with = "budget")]
+    daily_budget_bytes: Option<Option<u64>>,
+    cost_per_mb: Option<f64>,
+    classes: Option<Vec<Class>>,
+}
+
+impl ProfilePatch {
+    /// Reads one `[profiles.NAME]` table (known keys only, checked before). A value of the wrong
+    /// type is reported with its key: each key is read on its own to find it.
+    fn from_table(profile: &str, table: toml::Table) -> Result<ProfilePatch, ProfileError> {
+        let read = |t: toml::Table| toml::Value::Table(t).try_into::<ProfilePatch>();
+        read(table.clone()).map_err(|whole| {
+            let culprit = table.iter().find_map(|(key, value)| {
+                let mut one = toml::Table::new();
+                one.insert(key.clone(), value.clone());
+                read(one).err().map(|e| (key.clone(), e))
+            });
+            let (key, e) = match culprit {
+                Some((key, e)) => (Some(key), e),
+                None => (None, whole),
+            };
+            let message = e.message().trim().to_owned();
+            ProfileError::BadValue {
+                profile: profile.to_owned(),
+                message: match key {
+                    Some(key) => format!("`{key}`: {message}"),
+                    None => message,
+                },
+            }
+        })
+    }
+
+    fn apply_to(self, p: &mut LinkProfile) {
+        fn set<T>(slot: &mut T, v: Option<T>) {
+            if let Some(v) = v {
+                *slot = v;
+            }
+        }
+        set(&mut p.rate_bps, self.rate_bps);
+        set(&mut p.effective_factor, self.effective_factor);
+        set(&mut p.latency_ms, self.latency_ms);
+        set(&mut p.chunk_bytes, self.chunk_bytes);
+        set(&mut p.max_message_bytes, self.max_message_bytes);
+        set(&mut p.daily_budget_bytes, self.daily_budget_bytes);
+        set(&mut p.cost_per_mb, self.cost_per_mb);
+        set(&mut p.classes, self.classes);
+    }
+
+    fn into_new(self, name: String) -> Result<LinkProfile, ProfileError> {
+        fn need<T>(name: &str, field: &'static str, v: Option<T>) -> Result<T, ProfileError> {
+            v.ok_or_else(|| ProfileError::Missing {
+                profile: name.to_owned(),
+                field,
+            })
+        }
+        Ok(LinkProfile {
+            rate_bps: need(&name, "rate_bps", self.rate_bps)?,
+            effective_factor: need(&name, "effective_factor", self.effective_factor)?,
+            latency_ms: need(&name, "latency_ms", self.latency_ms)?,
+            chunk_bytes: need(&name, "chunk_bytes", self.chunk_bytes)?,
+            max_message_bytes: need(&name, "max_message_bytes", self.max_message_bytes)?,
+            daily_budget_bytes: self.daily_budget_bytes.flatten(),
+            cost_per_mb: need(&name, "cost_per_mb", self.cost_per_mb)?,
+            classes: need(&name, "classes", self.classes)?,
+            name,
+        })
+    }
+}
+
+/// `daily_budget_bytes`: a byte count, or `"none"` for no limit.
+fn budget<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Option<u64>>, D::Error> {
+    struct Budget;
+    impl Visitor<'_> for Budget {
+        type Value = Option<u64>;
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a number of bytes ≥ 0 or \"none\"")
+        }
+        fn visit_u64<E: de::Error>(self, v: u64) -> Result<Option<u64>, E> {
+            Ok(Some(v))
+        }
+        fn visit_i64<E: de::Error>(self, v: i64) -> Result<Option<u64>, E> {
+            u64::try_from(v)
+                .map(Some)
+                .map_err(|_| E::invalid_value(de::Unexpected::Signed(v), &self))
+        }
+        fn visit_str<E: de::Error>(self, v: &str) -> Result<Option<u64>, E> {
+            match v {
+                "none" => Ok(None),
+                _ => Err(E::invalid_value(de::Unexpected::Str(v), &self)),
+            }
+        }
+    }
+    d.deserialize_any(Budget).map(Some)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> ProfileError {
+        Profiles::from_toml(text).unwrap_err()
+    }
+
+    #[test]
+    fn builtins_are_the_seven_links_and_all_valid() {
+        let profiles = Profiles::builtin();
+        let names: Vec<_> = profiles.names().collect();
+        assert_eq!(
+            names,
+            [
+                "ethernet",
+                "shore-wifi",
+                "vdes-ter",
+                "s-vdes",
+                "vsat",
+                "starlink-maritime",
+                "ais"
+            ]
+        );
+        for p in profiles.iter() {
+            p.validate().unwrap_or_else(|e| panic!("{}: {e}", p.name));
+            assert_eq!(LinkProfile::builtin(&p.name).as_ref(), Some(p));
+        }
+        assert_eq!(LinkProfile::builtin("carrier-pigeon"), None);
+    }
+
+    #[test]
+    fn shaped_rates_follow_the_table() {
+        let rate = |n: &str| LinkProfile::builtin(n).unwrap().shaped_rate_bytes_per_s();
+        assert_eq!(rate("ethernet"), 11_250_000.0);
+        assert_eq!(rate("shore-wifi"), 1_500_000.0);
+        assert_eq!(rate("vdes-ter"), 15_360.0);
+        assert_eq!(rate("s-vdes"), 6_250.0);
+        assert_eq!(rate("vsat"), 175_000.0);
+        assert_eq!(rate("starlink-maritime"), 3_750_000.0);
+        assert_eq!(rate("ais"), 240.0);
+    }
+
+    #[test]
+    fn classes_per_link() {
+        let p = |n: &str| LinkProfile::builtin(n).unwrap();
+        assert!(p("ethernet").carries(Class::Bulk));
+        assert!(!p("ethernet").carries(Class::Beacon));
+        let vdes = p("vdes-ter");
+        assert_eq!(
+            vdes.classes,
+            [
+                Class::FlagFrame,
+                Class::RecordHeaders,
+                Class::Reports,
+                Class::Heatmaps
+            ]
+        );
+        assert_eq!(vdes.max_message_bytes, 256);
+        assert!(vdes.max_message_bytes >= MAX_FLAG_FRAME_BYTES);
+        assert!(!p("s-vdes").carries(Class::Heatmaps));
+        assert!(!p("vsat").carries(Class::Bulk));
+        let ais = p("ais");
+        assert_eq!(ais.classes, [Class::Beacon]);
+        assert_eq!((ais.chunk_bytes, ais.max_message_bytes), (68, 68));
+        assert!(ais.max_message_bytes >= BEACON_LEN);
+    }
+
+    #[test]
+    fn partial_override_of_a_builtin() {
+        let profiles = Profiles::from_toml(
+            "[profiles.vdes-ter]\neffective_factor = 0.35\nchunk_bytes = 4096\n",
+        )
+        .unwrap();
+        let vdes = profiles.get("vdes-ter").unwrap();
+        assert_eq!(vdes.effective_factor, 0.35);
+        assert_eq!(vdes.chunk_bytes, 4096);
+        let mut expected = LinkProfile::builtin("vdes-ter").unwrap();
+        expected.effective_factor = 0.35;
+        expected.chunk_bytes = 4096;
+        assert_eq!(vdes, &expected, "other fields untouched");
+        assert_eq!(
+            profiles.get("ethernet"),
+            LinkProfile::builtin("ethernet").as_ref()
+        );
+    }
+
+    #[test]
+    fn budget_can_be_set_or_lifted() {
+        let profiles = Profiles::from_toml(
+            "[profiles.vsat]\ndaily_budget_bytes = \"none\"\n\
+             [profiles.ethernet]\ndaily_budget_bytes = 1_000\n",
+        )
+        .unwrap();
+        assert_eq!(profiles.get("vsat").unwrap().daily_budget_bytes, None);
+        assert_eq!(
+            profiles.get("ethernet").unwrap().daily_budget_bytes,
+            Some(1_000)
+        );
+        let e = err("[profiles.vsat]\ndaily_budget_bytes = -1\n");
+        assert_eq!(e.code(), "bad_value");
+        let e = err("[profiles.vsat]\ndaily_budget_bytes = \"lots\"\n");
+        assert!(e.to_string().contains("none"), "{e}");
+    }
+
+    #[test]
+    fn a_new_profile_gives_every_field() {
+        let full = "[profiles.harbour-lte]\nrate_bps = 10_000_000\neffective_factor = 0.5\n\
+                    latency_ms = 50\nchunk_bytes = 262144\nmax_message_bytes = 1048576\n\
+                    cost_per_mb = 0.5\nclasses = [\"flag-frame\", \"record-headers\"]\n";
+        let profiles = Profiles::from_toml(full).unwrap();
+        let lte = profiles.get("harbour-lte").unwrap();
+        assert_eq!(lte.shaped_rate_bytes_per_s(), 625_000.0);
+        assert_eq!(lte.daily_budget_bytes, None);
+        assert_eq!(lte.classes, [Class::FlagFrame, Class::RecordHeaders]);
+        assert_eq!(profiles.names().last(), Some("harbour-lte"));
+
+        let without_latency = full.replace("latency_ms = 50\n", "");
+        assert_eq!(
+            err(&without_latency),
+            ProfileError::Missing {
+                profile: "harbour-lte".into(),
+                field: "latency_ms"
+            }
+        );
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_naming_profile_and_key() {
+        let e = err("[profiles.vdes-ter]\neffective_factor = 0.35\nchunk_size = 4096\n");
+        assert_eq!(
+            e,
+            ProfileError::UnknownKey {
+                profile: "vdes-ter".into(),
+                key: "chunk_size".into()
+            }
+        );
+        let text = e.to_string();
+        assert!(
+            text.contains("`vdes-ter`") && text.contains("`chunk_size`"),
+            "{text}"
+        );
+        assert_eq!(e.code(), "unknown_key");
+        // A misspelt top-level table is refused too.
+        let e = err("[profile.vdes-ter]\nchunk_bytes = 4096\n");
+        assert_eq!(e.code(), "syntax");
+        assert!(e.to_string().contains("profile"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_name_the_profile_and_key() {
+        let e = err("[profiles.ais]\nchunk_bytes = \"big\"\n");
+        assert_eq!(e.code(), "bad_value");
+        let text = e.to_string();
+        assert!(
+            text.contains("`ais`") && text.contains("chunk_bytes"),
+            "{text}"
+        );
+        let e = err("[profiles.ais]\nclasses = [\"beacons\"]\n");
+        assert!(e.to_string().contains("beacons"), "{e}");
+        let e = err("[profiles.ais]\nchunk_bytes = = 3\n");
+        assert_eq!(e.code(), "syntax");
+        assert!(e.to_string().contains("line 2"), "{e}");
+    }
+
+    #[test]
+    fn validation_rules() {
+        for (toml, field) in [
+            (
+                "[profiles.vsat]\neffective_factor = 0.0\n",
+                "effective_factor",
+            ),
+            (
+                "[profiles.vsat]\neffective_factor = 1.5\n",
+                "effective_factor",
+            ),
+            (
+                "[profiles.vsat]\neffective_factor = nan\n",
+                "effective_factor",
+            ),
+            ("[profiles.vsat]\nrate_bps = 0\n", "rate_bps"),
+            ("[profiles.vsat]\nchunk_bytes = 0\n", "chunk_bytes"),
+            (
+                "[profiles.vsat]\nmax_message_bytes = 0\n",
+                "max_message_bytes",
+            ),
+            ("[profiles.vsat]\ncost_per_mb = -1.0\n", "cost_per_mb"),
+            ("[profiles.vsat]\nclasses = []\n", "classes"),
+            (
+                "[profiles.vsat]\nclasses = [\"bulk\", \"bulk\"]\n",
+                "classes",
+            ),
+            // AIS cannot split a message, so a chunk must fit one.
+            ("[profiles.ais]\nchunk_bytes = 69\n", "chunk_bytes"),
+            // A flag frame or a beacon must fit one frame.
+            (
+                "[profiles.ais]\nmax_message_bytes = 25\nchunk_bytes = 25\n",
+                "max_message_bytes",
+            ),
+            (
+                "[profiles.vdes-ter]\nmax_message_bytes = 247\n",
+                "max_message_bytes",
+            ),
+        ] {
+            match err(toml) {
+                ProfileError::Invalid {
+                    profile,
+                    field: f,
+                    reason,
+                } => {
+                    assert_eq!(f, field, "{toml}: {reason}");
+                    assert!(toml.contains(&format!("[profiles.{profile}]")));
+                }
+                other => panic!("{toml}: {other:?}"),
+            }
+        }
+        // The factor's bounds: 1 is allowed, as an integer too.
+        Profiles::from_toml("[profiles.vsat]\neffective_factor = 1\n").unwrap();
+        // Chunks larger than a frame are fine where the link layer fragments.
+        Profiles::from_toml("[profiles.vdes-ter]\nchunk_bytes = 65536\n").unwrap();
+    }
+
+    #[test]
+    fn a_failed_document_changes_nothing() {
+        let mut profiles = Profiles::builtin();
+        let e = profiles
+            .apply_toml("[profiles.ethernet]\nchunk_bytes = 1\n[profiles.vsat]\nrate_bps = 0\n")
+            .unwrap_err();
+        assert_eq!(e.code(), "invalid");
+        assert_eq!(profiles, Profiles::builtin());
+        profiles.apply_toml("").unwrap();
+        assert_eq!(profiles, Profiles::builtin());
+    }
+
+    #[test]
+    fn insert_validates() {
+        let mut profiles = Profiles::builtin();
+        let mut p = LinkProfile::builtin("ais").unwrap();
+        p.name = "ais-b".into();
+        profiles.insert(p.clone()).unwrap();
+        assert_eq!(profiles.get("ais-b"), Some(&p));
+        p.effective_factor = 0.0;
+        assert_eq!(profiles.insert(p).unwrap_err().code(), "invalid");
+    }
+
+    #[test]
+    fn fields_list_matches_the_patch() {
+        // Every listed key is accepted (so FIELDS and ProfilePatch agree).
+        for key in FIELDS {
+            let value = match key {
+                "effective_factor" | "cost_per_mb" => "0.5",
+                "classes" => "[\"flag-frame\"]",
+                "max_message_bytes" => "4096",
+                _ => "1000",
+            };
+            Profiles::from_toml(&format!("[profiles.vsat]\n{key} = {value}\n"))
+                .unwrap_or_else(|e| panic!("{key}: {e}"));
+        }
+    }
+}
