@@ -2,6 +2,7 @@
 //! binaries (built on first use) and running them as processes.
 
 pub mod ingest;
+pub mod linksim;
 pub mod vectors;
 
 use std::path::PathBuf;
