@@ -5,62 +5,78 @@ pub mod ingest;
 pub mod linksim;
 pub mod vectors;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-/// Path of a workspace binary (`eds`, `eds-verify`, `eds-cloud`), building the workspace's
-/// binaries once per test process so that `cargo test -p eds-tests` works on its own.
+/// Binaries of this package (`tests/src/bin/`), built on their own so that asking for one does
+/// not change how the other packages' binaries are built.
+const OWN_BINS: [&str; 1] = ["eds-linksim"];
+
+/// Path of a workspace binary (`eds`, `eds-verify`, `eds-cloud`, or this package's
+/// `eds-linksim`), building the workspace's binaries once per test process so that
+/// `cargo test -p eds-tests` works on its own.
 pub fn bin(name: &str) -> PathBuf {
     static BUILT: OnceLock<()> = OnceLock::new();
+    static BUILT_OWN: OnceLock<()> = OnceLock::new();
     let dir = target_dir();
-    BUILT.get_or_init(|| {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.args([
-            "build",
-            "--quiet",
-            "--bins",
-            "-p",
-            "eds-edge",
-            "-p",
-            "eds-shared",
-            "-p",
-            "eds-cloud",
-        ]);
-        if dir.ends_with("release") {
-            cmd.arg("--release");
-        }
-        // Not the variables cargo set for this test process: build scripts that track one of
-        // them (ring's tracks CARGO_MANIFEST_DIR) would otherwise see a change between this
-        // build and a plain `cargo build`, and every crate above them would be rebuilt each time.
-        for (name, _) in std::env::vars_os() {
-            let name = name.to_string_lossy();
-            if name.starts_with("CARGO_PKG_")
-                || name.starts_with("CARGO_BIN_")
-                || [
-                    "CARGO_MANIFEST_DIR",
-                    "CARGO_MANIFEST_PATH",
-                    "CARGO_MANIFEST_LINKS",
-                    "CARGO_CRATE_NAME",
-                    "CARGO_PRIMARY_PACKAGE",
-                    "CARGO_TARGET_TMPDIR",
-                    "OUT_DIR",
-                ]
-                .contains(&name.as_ref())
-            {
-                cmd.env_remove(name.as_ref());
-            }
-        }
-        let status = cmd
-            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-            .status()
-            .expect("run cargo build for the binaries");
-        assert!(status.success(), "cargo build of the binaries failed");
-    });
+    if OWN_BINS.contains(&name) {
+        BUILT_OWN.get_or_init(|| cargo_build(&dir, &["--bins", "-p", "eds-tests"]));
+    } else {
+        BUILT.get_or_init(|| {
+            cargo_build(
+                &dir,
+                &[
+                    "--bins",
+                    "-p",
+                    "eds-edge",
+                    "-p",
+                    "eds-shared",
+                    "-p",
+                    "eds-cloud",
+                ],
+            )
+        });
+    }
     let path = dir.join(name);
     assert!(path.exists(), "{} was not built", path.display());
     path
+}
+
+/// `cargo build --quiet ARGS` in the workspace, for the profile of `dir` (`target/<profile>`).
+fn cargo_build(dir: &Path, args: &[&str]) {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.args(["build", "--quiet"]).args(args);
+    if dir.ends_with("release") {
+        cmd.arg("--release");
+    }
+    // Not the variables cargo set for this test process: build scripts that track one of
+    // them (ring's tracks CARGO_MANIFEST_DIR) would otherwise see a change between this
+    // build and a plain `cargo build`, and every crate above them would be rebuilt each time.
+    for (name, _) in std::env::vars_os() {
+        let name = name.to_string_lossy();
+        if name.starts_with("CARGO_PKG_")
+            || name.starts_with("CARGO_BIN_")
+            || [
+                "CARGO_MANIFEST_DIR",
+                "CARGO_MANIFEST_PATH",
+                "CARGO_MANIFEST_LINKS",
+                "CARGO_CRATE_NAME",
+                "CARGO_PRIMARY_PACKAGE",
+                "CARGO_TARGET_TMPDIR",
+                "OUT_DIR",
+            ]
+            .contains(&name.as_ref())
+        {
+            cmd.env_remove(name.as_ref());
+        }
+    }
+    let status = cmd
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+        .status()
+        .expect("run cargo build for the binaries");
+    assert!(status.success(), "cargo build of the binaries failed");
 }
 
 /// `target/<profile>` of the running test binary (which lives in `target/<profile>/deps`).
