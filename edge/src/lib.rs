@@ -7,5 +7,6 @@
 #![forbid(unsafe_code)]
 
 pub mod ledger;
+pub mod mission;
 pub mod push;
 pub mod uplink;

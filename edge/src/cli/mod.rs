@@ -4,6 +4,7 @@ mod bench;
 mod json;
 mod ledger;
 mod push;
+mod sync;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -42,6 +43,12 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Upload the ledger to the cloud ingest and store its receipt (exit 1 refused, 2 could not run).
     Push(push::PushArgs),
+    /// Link-aware uplink: flags first, then records, reports, heatmaps, bulk, shaped to the
+    /// link (exit 1 refused, 2 could not run). `eds sync status` prints the last state.
+    Sync(sync::SyncArgs),
+    /// Simulated missions for tests and demos.
+    #[command(subcommand)]
+    Mission(sync::MissionCommand),
 }
 
 /// Runs a parsed command line.
@@ -51,6 +58,8 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ledger(cmd) => ledger::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Push(a) => push::run(a),
+        Command::Sync(a) => sync::run(a),
+        Command::Mission(cmd) => sync::run_mission(cmd),
     }
 }
 

@@ -114,7 +114,17 @@ impl BlobStore {
     pub(crate) fn path(&self, hash: &Hash) -> PathBuf {
         self.shard(hash).join(hex::encode(hash))
     }
+}
 
+/// Path of the file holding (or that would hold) the blob with hash `hash` in the ledger in
+/// `dir`, without opening the ledger: `dir/objects/<first byte, 2 hex>/<64 hex>`.
+pub fn object_path(dir: &Path, hash: &Hash) -> PathBuf {
+    dir.join(OBJECTS_DIR)
+        .join(hex::encode(&hash[..1]))
+        .join(hex::encode(hash))
+}
+
+impl BlobStore {
     /// The stored content (as it is on disk, not checked against `hash`), `None` if absent.
     pub(crate) fn read(&self, hash: &Hash) -> Result<Option<Vec<u8>>, LedgerError> {
         let path = self.path(hash);

@@ -284,6 +284,17 @@ struct EnvelopeBody {
     sequence: Option<u64>,
 }
 
+/// The answer to a flag frame.
+#[derive(Debug, Clone, Deserialize, PartialEq, Eq)]
+pub struct FrameAck {
+    /// Hash of the flag record the frame summarises, hex.
+    pub record_hash: String,
+    /// Its sequence.
+    pub sequence: u64,
+    /// `queued` or `duplicate`.
+    pub status: String,
+}
+
 /// A blocking client of one ingest server.
 #[derive(Debug, Clone)]
 pub struct Client {
@@ -507,6 +518,25 @@ impl Client {
             "PUT",
             &format!("/v1/blobs/{}/chunks/{offset}", hex::encode(hash)),
             Some(("application/octet-stream", chunk)),
+        )
+    }
+
+    /// Submits one compact signed flag frame (docs/formats.md § Uplink frames) ahead of its
+    /// record.
+    pub fn post_flag_frame(&self, device: &str, frame: &[u8]) -> Result<FrameAck, ClientError> {
+        self.json(
+            "POST",
+            &format!("/v1/devices/{device}/flag-frames"),
+            Some(("application/vnd.edgesentry.flag-frame", frame)),
+        )
+    }
+
+    /// Submits AIS beacons (26 bytes each, concatenated), as a shore gateway would forward them.
+    pub fn post_beacons(&self, beacons: &[u8]) -> Result<serde_json::Value, ClientError> {
+        self.json(
+            "POST",
+            "/v1/beacons",
+            Some(("application/vnd.edgesentry.beacons", beacons)),
         )
     }
 

@@ -358,6 +358,21 @@ pub fn push(
     }
 
     // 4. Checkpoint → receipt.
+    let r = obtain_receipt(ledger, client, device)?;
+    summary.receipt = Some(r.clone());
+    progress(&Progress::Receipt(r));
+    Ok(())
+}
+
+/// Submits the ledger's latest signed checkpoint, checks the cloud's countersigned copy (our
+/// checkpoint, signed by the device and by the cloud key it names) and stores it in the
+/// ledger's `receipts` tree under its tree size, flushed. Call it only once every record and
+/// blob the checkpoint covers is acknowledged.
+pub fn obtain_receipt(
+    ledger: &Ledger,
+    client: &Client,
+    device: &str,
+) -> Result<ReceiptSummary, PushError> {
     let signed = ledger
         .checkpoint()?
         .ok_or_else(|| PushError::Local("the ledger has no signed checkpoint".into()))?;
@@ -384,16 +399,13 @@ pub fn push(
         .receipts()
         .flush()
         .map_err(|e| PushError::Local(format!("flushing the receipt: {e}")))?;
-    let r = ReceiptSummary {
+    Ok(ReceiptSummary {
         size: cp.size(),
         root: hex::encode(cp.root_hash()),
         bytes: receipt.checkpoint.len(),
         cloud_name: receipt.cloud_name.clone(),
         cloud_public_key: receipt.cloud_public_key.clone(),
-    };
-    summary.receipt = Some(r.clone());
-    progress(&Progress::Receipt(r));
-    Ok(())
+    })
 }
 
 /// Makes sure the cloud stores the blob `hash`, sending only what it is missing.

@@ -1,0 +1,373 @@
+//! `eds sync`: the link-aware uplink (edge/src/uplink), `eds sync status`, `eds sync
+//! profiles`; and `eds mission record`, the offline mission recorder the uplink tests use.
+//!
+//! Exit codes of `eds sync`: 0 synced (everything, or everything the current link carries —
+//! the summary says what is held); 1 the cloud refused something retrying cannot fix
+//! (`equivocation`, a verification failure); 2 could not run (ledger, config, gave up on a
+//! link that stayed down).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use eds_edge::mission::{self, MissionSpec};
+use eds_edge::uplink::engine::{Engine, LedgerAccess, SyncEvent, SyncOptions};
+use eds_edge::uplink::link_state::LinkSource;
+use eds_edge::uplink::profile::Profiles;
+use eds_edge::uplink::status::SyncState;
+use eds_proto::record::DeviceId;
+use serde_json::json;
+
+use super::{EXIT_ERROR, EXIT_INVALID};
+
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct SyncArgs {
+    #[command(subcommand)]
+    command: Option<SyncCommand>,
+    #[command(flatten)]
+    run: SyncRunArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum SyncCommand {
+    /// What the last sync left: link, cloud head, pending bytes per class, last error (offline).
+    Status {
+        /// Ledger directory.
+        #[arg(long)]
+        db: PathBuf,
+        /// Print the state as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The link profiles (built in, with the overrides of `--profiles`).
+    Profiles {
+        /// TOML file overriding or adding profiles.
+        #[arg(long)]
+        profiles: Option<PathBuf>,
+        /// Print them as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Args)]
+struct SyncRunArgs {
+    /// Ledger directory.
+    #[arg(long)]
+    db: Option<PathBuf>,
+    /// Base URL of the ingest service, e.g. http://127.0.0.1:8080.
+    #[arg(long)]
+    url: Option<String>,
+    /// The link: a profile name (`ethernet`, `vdes-ter`, `ais`, …) or `down`.
+    #[arg(long, conflicts_with_all = ["link_file", "link_url"])]
+    link: Option<String>,
+    /// A file naming the current link, re-read while running (the vessel's router writes it).
+    #[arg(long, conflicts_with = "link_url")]
+    link_file: Option<PathBuf>,
+    /// An HTTP endpoint answering the current link, re-read while running.
+    #[arg(long)]
+    link_url: Option<String>,
+    /// TOML file overriding or adding link profiles.
+    #[arg(long)]
+    profiles: Option<PathBuf>,
+    /// The device's secret key file: signs compact flag frames sent ahead of the chain.
+    #[arg(long)]
+    key: Option<PathBuf>,
+    /// Keep running: follow new records and link changes until interrupted.
+    #[arg(long, conflicts_with = "once")]
+    watch: bool,
+    /// One pass, then exit (the default).
+    #[arg(long)]
+    once: bool,
+    /// Requests in flight at most (one is kept for alerts).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(2..=64))]
+    workers: u32,
+    /// Records per batch at most (batches are also cut at the link's chunk size).
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u32).range(1..))]
+    batch_records: u32,
+    /// Without --watch: give up after the link was down (or nothing moved) this many seconds.
+    #[arg(long, default_value_t = 600)]
+    give_up_after_s: u64,
+    /// Seconds between progress lines.
+    #[arg(long, default_value_t = 1.0)]
+    progress_s: f64,
+    /// Print one JSON object at the end (the report, or the error) instead of progress lines.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: SyncArgs) -> Result<ExitCode> {
+    match a.command {
+        Some(SyncCommand::Status { db, json }) => status(&db, json),
+        Some(SyncCommand::Profiles { profiles, json }) => list_profiles(profiles, json),
+        None => sync(a.run),
+    }
+}
+
+fn load_profiles(path: Option<&PathBuf>) -> Result<Profiles> {
+    match path {
+        None => Ok(Profiles::builtin()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading profiles {}", p.display()))?;
+            Profiles::from_toml(&text).with_context(|| format!("profiles {}", p.display()))
+        }
+    }
+}
+
+fn sync(a: SyncRunArgs) -> Result<ExitCode> {
+    let db = a.db.context("--db is required")?;
+    let url = a.url.context("--url is required")?;
+    let link = match (a.link, a.link_file, a.link_url) {
+        (Some(n), _, _) => LinkSource::Fixed(n),
+        (_, Some(f), _) => LinkSource::File(f),
+        (_, _, Some(u)) => LinkSource::Endpoint(u),
+        _ => LinkSource::Fixed("ethernet".into()),
+    };
+    let mut options = SyncOptions::new(url, link);
+    options.profiles = load_profiles(a.profiles.as_ref())?;
+    if let Some(k) = &a.key {
+        options.key = Some(eds_shared::keys::read_secret_key(k)?);
+    }
+    options.watch = a.watch;
+    options.workers = a.workers as usize;
+    options.max_batch_records = a.batch_records as usize;
+    options.give_up_after = Duration::from_secs(a.give_up_after_s);
+    options.progress_every = Duration::from_secs_f64(a.progress_s.max(0.05));
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+    }
+    options.stop = Some(stop);
+    let engine = Engine::new(LedgerAccess::Path(db), options)?;
+    let human = !a.json;
+    let mut on_event = |e: &SyncEvent| {
+        if human {
+            print_event(e);
+        }
+    };
+    match engine.run(&mut on_event) {
+        Ok(report) => {
+            if a.json {
+                let mut v = serde_json::to_value(&report)?;
+                v["ok"] = true.into();
+                println!("{v}");
+            } else {
+                let (sent, acked, failed) = report.totals();
+                println!(
+                    "sync {}: cloud holds {} of {} records; {} bytes acknowledged, {} sent, {} lost in cut requests; {} retries",
+                    if report.complete { "complete" } else { "done for this link" },
+                    report.cloud_records,
+                    report.ledger_records,
+                    acked,
+                    sent,
+                    failed,
+                    report.failures
+                );
+                if let Some(h) = &report.held {
+                    println!("held: {h}");
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            let code = if e.is_refusal() {
+                EXIT_INVALID
+            } else {
+                EXIT_ERROR
+            };
+            if a.json {
+                println!(
+                    "{}",
+                    json!({"ok": false, "error": {"code": e.code(), "message": e.to_string()}})
+                );
+            }
+            eprintln!("eds sync: [{}] {e}", e.code());
+            Ok(ExitCode::from(code))
+        }
+    }
+}
+
+fn print_event(e: &SyncEvent) {
+    match e {
+        SyncEvent::Link(r) => println!("link: {}", r.describe()),
+        SyncEvent::Start {
+            cloud_records,
+            ledger_records,
+        } => println!("cloud holds {cloud_records} records; ledger holds {ledger_records}"),
+        SyncEvent::Progress(p) => println!("{}", p.human()),
+        SyncEvent::FlagFrame { sequence, status } => {
+            println!("flag frame of record {sequence}: {status}")
+        }
+        SyncEvent::Retry { what, error } => eprintln!("retrying {what}: {error}"),
+        SyncEvent::Receipt(r) => println!(
+            "receipt: tree size {}, countersigned by {} ({})",
+            r.size, r.cloud_name, r.cloud_public_key
+        ),
+        _ => {}
+    }
+}
+
+fn status(db: &std::path::Path, as_json: bool) -> Result<ExitCode> {
+    let state = SyncState::load(db).map_err(anyhow::Error::msg)?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&state)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    if state.updated_ms == 0 {
+        println!("never synced");
+        return Ok(ExitCode::SUCCESS);
+    }
+    let age_s = eds_edge::uplink::status::now_ms().saturating_sub(state.updated_ms) / 1000;
+    println!(
+        "device {} → {} (last update {age_s} s ago, link {})",
+        state.device_id, state.url, state.link
+    );
+    println!(
+        "records: ledger {}, cloud {}, receipt covers {}",
+        state.ledger_records, state.cloud_records, state.receipt_size
+    );
+    for (name, c) in &state.classes {
+        println!(
+            "  {name:<15} {:>12} bytes acknowledged, {:>12} pending in {} item(s){}",
+            c.acked_bytes,
+            c.pending_bytes,
+            c.pending_items,
+            if c.carried || c.pending_bytes == 0 {
+                String::new()
+            } else {
+                " — held: the link does not carry it".into()
+            }
+        );
+    }
+    for (day, links) in state.bytes_by_day.iter().rev().take(1) {
+        for (link, n) in links {
+            println!("sent today ({day}) over {link}: {n} bytes");
+        }
+    }
+    if let Some(e) = &state.last_error {
+        println!("last error: {e}");
+    }
+    println!(
+        "{}",
+        if state.complete {
+            "complete"
+        } else {
+            "not complete"
+        }
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn list_profiles(path: Option<PathBuf>, as_json: bool) -> Result<ExitCode> {
+    let profiles = load_profiles(path.as_ref())?;
+    if as_json {
+        let all: Vec<_> = profiles.iter().collect();
+        println!("{}", serde_json::to_string_pretty(&all)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{:<18} {:>12} {:>6} {:>8} {:>9} {:>9} {:>12} {:>8}  classes",
+        "profile", "rate bps", "eff", "lat ms", "chunk", "max msg", "budget/day", "$/MB"
+    );
+    for p in profiles.iter() {
+        let classes: Vec<_> = p.classes.iter().map(|c| c.as_str()).collect();
+        println!(
+            "{:<18} {:>12} {:>6.2} {:>8} {:>9} {:>9} {:>12} {:>8.2}  {}",
+            p.name,
+            p.rate_bps,
+            p.effective_factor,
+            p.latency_ms,
+            p.chunk_bytes,
+            p.max_message_bytes,
+            p.daily_budget_bytes
+                .map_or("—".to_owned(), |b| b.to_string()),
+            p.cost_per_mb,
+            classes.join(",")
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `eds mission record`: a time-compressed mission recorded offline (for tests and demos).
+#[derive(Debug, Subcommand)]
+pub enum MissionCommand {
+    /// Record a simulated mission into a ledger: sweeps, flags and multi-MB reports, with
+    /// mission timestamps, as fast as the disk allows.
+    Record {
+        /// Ledger directory (created if missing).
+        #[arg(long)]
+        db: PathBuf,
+        /// Device secret key.
+        #[arg(long)]
+        key: PathBuf,
+        /// Device id.
+        #[arg(long)]
+        device_id: String,
+        /// Mission length in hours.
+        #[arg(long, default_value_t = 4.0)]
+        hours: f64,
+        /// Seconds between sweeps.
+        #[arg(long, default_value_t = 2)]
+        sweep_every_s: u64,
+        /// Seconds between flags (0: none).
+        #[arg(long, default_value_t = 900)]
+        flag_every_s: u64,
+        /// Number of reports.
+        #[arg(long, default_value_t = 3)]
+        reports: u32,
+        /// Bytes of each report's scan (bulk) blob.
+        #[arg(long, default_value_t = 3_000_000)]
+        scan_bytes: usize,
+        /// Bytes of each report's heatmap PNG.
+        #[arg(long, default_value_t = 400_000)]
+        heatmap_bytes: usize,
+        /// Bytes of each report's JSON.
+        #[arg(long, default_value_t = 40_000)]
+        report_json_bytes: usize,
+        /// Content seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+pub fn run_mission(cmd: MissionCommand) -> Result<ExitCode> {
+    let MissionCommand::Record {
+        db,
+        key,
+        device_id,
+        hours,
+        sweep_every_s,
+        flag_every_s,
+        reports,
+        scan_bytes,
+        heatmap_bytes,
+        report_json_bytes,
+        seed,
+    } = cmd;
+    anyhow::ensure!(
+        hours.is_finite() && hours > 0.0 && hours <= 24.0 * 30.0,
+        "--hours must be in (0, 720]"
+    );
+    let key = eds_shared::keys::read_secret_key(&key)?;
+    let device = DeviceId::new(&device_id).map_err(|e| anyhow::anyhow!("--device-id: {e}"))?;
+    let spec = MissionSpec {
+        duration_s: (hours * 3600.0).round() as u64,
+        sweep_every_s,
+        flag_every_s,
+        reports,
+        report_json_bytes,
+        heatmap_bytes,
+        scan_bytes,
+        seed,
+        ..MissionSpec::default()
+    };
+    let summary = mission::record(&db, &key, &device, &spec)?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(ExitCode::SUCCESS)
+}
