@@ -33,6 +33,7 @@ tags:
   - name: receipts
   - name: export
   - name: blobs
+  - name: uplink
   - name: operations
 
 paths:
@@ -372,6 +373,176 @@ paths:
         '503':
           $ref: '#/components/responses/StorageUnavailable'
 
+  /v1/devices/{device}/flag-frames:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    post:
+      tags: [uplink]
+      operationId: postFlagFrame
+      summary: Submit one signed flag frame (VDES); its flag is published provisionally
+      description: |
+        The body is one flag frame (`docs/formats.md` §12.1, at most 248 bytes; body limit
+        1 KiB). It is verified against the device's keys: the registry's active keys plus
+        the keys that rotation records of the stored chain introduced (a key retired by a
+        rotation at sequence `r` is `revoked_key` for frames with a sequence above `r`). The
+        stored chain need not reach the frame's sequence. A verified frame is kept as
+        evidence (`flagframes/{device}/{seq:020}/{record_hash}`) and, unless the record it
+        names is already stored, its flag event (with `"provisional": true`) is queued under
+        `outbox/{record_hash}`, the key the stored record uses later, so each sink gets the
+        flag once. A frame naming another record than the one stored at its sequence is an
+        equivocation (`409`; the frame is kept as evidence).
+      requestBody:
+        required: true
+        content:
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+      responses:
+        '202':
+          description: The frame is verified and kept; its flag is queued (or was before).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/FrameOutcome'
+        '400':
+          description: '`truncated`, `malformed`, `trailing_bytes`: the body is not one flag frame; `bad_request`: the path does not parse.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/FrameDecodeCodes'
+        '404':
+          $ref: '#/components/responses/UnknownDevice'
+        '409':
+          description: |
+            `equivocation`: a record with another hash is stored for the frame's sequence. The
+            frame is kept as evidence and an alert is logged; `sequence` names it.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/FrameEquivocationCode'
+        '413':
+          $ref: '#/components/responses/BodyTooLarge'
+        '422':
+          description: |
+            `device_mismatch` (the frame's device is not `{device}`), `unknown_key`,
+            `revoked_key`, `bad_signature`; `sequence` is the frame's.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/FrameRejectedCodes'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/beacons:
+    post:
+      tags: [uplink]
+      operationId: postBeacons
+      summary: Submit AIS beacons (unauthenticated by design)
+      description: |
+        The body is one or more 26-byte beacons back to back (`docs/formats.md` §12.2; body
+        limit 4 KiB). Each device tag must name exactly one registered device. Beacons carry
+        no signature: each is reported `authenticated` only when the record it names is
+        stored with a hash that starts with its `head_hash_prefix`. When a stored record
+        contradicts one beacon, or one does not decode or names no device, the whole upload
+        is refused and nothing is stored. Each beacon is stored create-if-absent as state
+        `beacons/{device}/{seq:020}` (the first beacon for a sequence is kept).
+      requestBody:
+        required: true
+        content:
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+      responses:
+        '200':
+          description: Every beacon is stored (now, or one for its sequence before).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BeaconOutcome'
+        '400':
+          description: '`truncated`, `malformed`, `trailing_bytes`: the body is not a sequence of beacons; `index` is the offending beacon.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/BeaconDecodeCodes'
+        '404':
+          description: '`unknown_device_tag`: no registered device (or more than one) has the beacon''s device tag; `index` is the beacon.'
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/UnknownDeviceTagCode'
+        '409':
+          description: |
+            `beacon_mismatch`: the record a beacon names is stored and its hash does not start
+            with the beacon's prefix (the beacon is not the device's). `index`, `sequence`.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/BeaconMismatchCode'
+        '413':
+          $ref: '#/components/responses/BodyTooLarge'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/devices/{device}/beacons:
+    parameters:
+      - $ref: '#/components/parameters/Device'
+    get:
+      tags: [uplink]
+      operationId: listBeacons
+      summary: The device's stored beacons, each checked against the stored chain now
+      parameters:
+        - name: from
+          in: query
+          required: false
+          description: First sequence (default 0).
+          schema:
+            type: integer
+            minimum: 0
+            maximum: 18446744073709551615
+            default: 0
+        - name: limit
+          in: query
+          required: false
+          description: Most beacons to list (default and maximum 1000; larger values are clamped, 0 counts as 1).
+          schema:
+            type: integer
+            minimum: 0
+            default: 1000
+      responses:
+        '200':
+          description: Beacons in sequence order.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BeaconList'
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '404':
+          $ref: '#/components/responses/UnknownDevice'
+        '500':
+          $ref: '#/components/responses/StoredChainInvalid'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
   /v1/blobs/{hash}:
     parameters:
       - $ref: '#/components/parameters/BlobHash'
@@ -658,6 +829,7 @@ components:
               description: Stable machine-readable code (docs/api.md § Errors).
               enum:
                 - unknown_device
+                - unknown_device_tag
                 - truncated
                 - malformed
                 - trailing_bytes
@@ -672,6 +844,7 @@ components:
                 - prev_hash_mismatch
                 - timestamp_regression
                 - equivocation
+                - beacon_mismatch
                 - checkpoint_invalid
                 - checkpoint_mismatch
                 - records_missing
@@ -699,11 +872,11 @@ components:
             index:
               type: integer
               minimum: 0
-              description: Position (0-based) of the offending record in the submitted batch.
+              description: Position (0-based) of the offending record in the submitted batch, or of the offending beacon in a beacon upload.
             sequence:
               type: integer
               minimum: 0
-              description: Sequence number of the offending record, when it decoded.
+              description: Sequence number of the offending record (or the sequence a refused flag frame or beacon names), when it decoded.
 
     # Per-response restrictions of Error.error.code (combined with Error by allOf).
     DecodeErrorCodes:
@@ -860,6 +1033,65 @@ components:
             code:
               enum: [stored_chain_invalid]
 
+    FrameDecodeCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [truncated, malformed, trailing_bytes, bad_request]
+    FrameRejectedCodes:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [sequence]
+          properties:
+            code:
+              enum: [device_mismatch, unknown_key, revoked_key, bad_signature]
+    FrameEquivocationCode:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [sequence]
+          properties:
+            code:
+              enum: [equivocation]
+    BeaconDecodeCodes:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [index]
+          properties:
+            code:
+              enum: [truncated, malformed, trailing_bytes]
+    UnknownDeviceTagCode:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [index]
+          properties:
+            code:
+              enum: [unknown_device_tag]
+    BeaconMismatchCode:
+      type: object
+      required: [error]
+      properties:
+        error:
+          type: object
+          required: [index, sequence]
+          properties:
+            code:
+              enum: [beacon_mismatch]
+
     RecordResult:
       type: object
       description: What happened to one record of the batch.
@@ -989,6 +1221,99 @@ components:
         missing_bytes:
           type: integer
           minimum: 0
+
+    FrameOutcome:
+      type: object
+      required: [record_hash, sequence, status]
+      additionalProperties: false
+      properties:
+        record_hash:
+          $ref: '#/components/schemas/Hex32'
+        sequence:
+          type: integer
+          minimum: 0
+        status:
+          type: string
+          enum: [queued, duplicate]
+          description: '`queued`: new, kept and its flag queued. `duplicate`: received before, or its record is already stored (its flag went out with the record).'
+
+    BeaconResult:
+      type: object
+      required: [device_id, sequence, alert, status, authenticated]
+      additionalProperties: false
+      properties:
+        device_id:
+          type: string
+        sequence:
+          type: integer
+          minimum: 0
+          description: The record sequence named (the beacon's 32 bits completed from the stored chain).
+        alert:
+          type: string
+          enum: [heartbeat, flag, mission_start, mission_end]
+        status:
+          type: string
+          enum: [stored, duplicate]
+          description: '`duplicate`: a beacon for this sequence was stored before (the first is kept).'
+        authenticated:
+          type: boolean
+          description: The named record is stored and its hash starts with the beacon's prefix.
+
+    BeaconOutcome:
+      type: object
+      required: [results]
+      additionalProperties: false
+      properties:
+        results:
+          type: array
+          minItems: 1
+          description: One entry per beacon, in body order.
+          items:
+            $ref: '#/components/schemas/BeaconResult'
+
+    StoredBeacon:
+      type: object
+      required: [sequence, device_tag, head_hash_prefix, alert, deviation_mm, timestamp_s, authenticated, mismatch]
+      additionalProperties: false
+      properties:
+        sequence:
+          type: integer
+          minimum: 0
+        device_tag:
+          type: string
+          pattern: '^[0-9a-f]{12}$'
+        head_hash_prefix:
+          type: string
+          pattern: '^[0-9a-f]{16}$'
+        alert:
+          type: string
+          enum: [heartbeat, flag, mission_start, mission_end]
+        deviation_mm:
+          type: integer
+          minimum: 0
+          maximum: 65534
+          nullable: true
+        timestamp_s:
+          type: integer
+          minimum: 0
+          maximum: 4294967295
+        authenticated:
+          type: boolean
+        mismatch:
+          type: boolean
+          description: The named record is stored with a hash that does not start with the prefix.
+
+    BeaconList:
+      type: object
+      required: [device_id, beacons]
+      additionalProperties: false
+      properties:
+        device_id:
+          type: string
+        beacons:
+          type: array
+          items:
+            $ref: '#/components/schemas/StoredBeacon'
 
     Health:
       type: object

@@ -32,6 +32,11 @@ pub struct AppState {
 /// Media type of record streams.
 pub const RECORDS_MEDIA_TYPE: &str = "application/vnd.edgesentry.records";
 
+/// Largest `POST …/flag-frames` body (a flag frame is at most 248 bytes).
+pub const MAX_FLAG_FRAME_BODY: usize = 1024;
+/// Largest `POST /v1/beacons` body (157 beacons of 26 bytes).
+pub const MAX_BEACONS_BODY: usize = 4096;
+
 /// An error response.
 #[derive(Debug)]
 pub struct AppError(GateError);
@@ -92,6 +97,15 @@ pub fn app(state: AppState) -> Router {
         .route("/v1/devices/{device}/checkpoint", get(get_checkpoint))
         .route("/v1/devices/{device}/proof", get(proof))
         .route("/v1/devices/{device}/bundle", get(bundle))
+        .route(
+            "/v1/devices/{device}/flag-frames",
+            post(post_flag_frame).layer(DefaultBodyLimit::max(MAX_FLAG_FRAME_BODY)),
+        )
+        .route("/v1/devices/{device}/beacons", get(list_beacons))
+        .route(
+            "/v1/beacons",
+            post(post_beacons).layer(DefaultBodyLimit::max(MAX_BEACONS_BODY)),
+        )
         .route("/v1/blobs/{hash}", get(blob_status))
         .route(
             "/v1/blobs/{hash}/chunks/{offset}",
@@ -244,6 +258,35 @@ async fn get_checkpoint(
         }
         .into()),
     }
+}
+
+async fn post_flag_frame(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    let outcome = s.gate.submit_flag_frame(&device, &body).await?;
+    Ok((StatusCode::ACCEPTED, Json(outcome)).into_response())
+}
+
+async fn post_beacons(State(s): State<AppState>, body: Bytes) -> ApiResult<Response> {
+    Ok(Json(s.gate.submit_beacons(&body).await?).into_response())
+}
+
+#[derive(Debug, Deserialize)]
+struct BeaconsQuery {
+    #[serde(default)]
+    from: u64,
+    limit: Option<usize>,
+}
+
+async fn list_beacons(
+    State(s): State<AppState>,
+    Path(device): Path<String>,
+    Query(q): Query<BeaconsQuery>,
+) -> ApiResult<Response> {
+    let limit = q.limit.unwrap_or(crate::frames::MAX_BEACONS_LISTED);
+    Ok(Json(s.gate.list_beacons(&device, q.from, limit).await?).into_response())
 }
 
 #[derive(Debug, Deserialize)]

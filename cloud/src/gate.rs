@@ -78,6 +78,18 @@ pub enum GateError {
         /// Details.
         message: String,
     },
+    /// A flag frame or a beacon was refused (`cloud/src/frames.rs`).
+    #[error("{message}")]
+    Uplink {
+        /// Stable code.
+        code: &'static str,
+        /// Details.
+        message: String,
+        /// Position of the offending beacon in the body.
+        index: Option<usize>,
+        /// Sequence the offending frame or beacon names, when it decoded.
+        sequence: Option<u64>,
+    },
     /// Something asked for does not exist.
     #[error("{message}")]
     NotFound {
@@ -120,6 +132,7 @@ impl GateError {
             GateError::Equivocation { .. } => "equivocation",
             GateError::Checkpoint { code, .. }
             | GateError::Blob { code, .. }
+            | GateError::Uplink { code, .. }
             | GateError::NotFound { code, .. } => code,
             GateError::Store(_) => "storage_unavailable",
             GateError::StoredChainInvalid { .. } => "stored_chain_invalid",
@@ -139,6 +152,12 @@ impl GateError {
             GateError::Blob { code, .. } if *code == "blob_too_large" => 413,
             GateError::Blob { code, .. } if *code == "blob_not_referenced" => 409,
             GateError::Blob { .. } => 422,
+            GateError::Uplink { code, .. } => match *code {
+                "truncated" | "trailing_bytes" | "malformed" => 400,
+                "unknown_device_tag" => 404,
+                "equivocation" | "beacon_mismatch" => 409,
+                _ => 422,
+            },
             GateError::Store(_) => 503,
             GateError::StoredChainInvalid { .. } | GateError::StoredReceiptUnverifiable { .. } => {
                 500
@@ -153,6 +172,7 @@ impl GateError {
                 Some(*index)
             }
             GateError::Rejected(e) => Some(e.index),
+            GateError::Uplink { index, .. } => *index,
             _ => None,
         }
     }
@@ -162,6 +182,7 @@ impl GateError {
         match self {
             GateError::Equivocation { sequence, .. } => Some(*sequence),
             GateError::Rejected(e) => e.sequence,
+            GateError::Uplink { sequence, .. } => *sequence,
             _ => None,
         }
     }
@@ -215,6 +236,8 @@ pub struct Gate {
     pub(crate) outbox: Option<Arc<Outbox>>,
     pub(crate) metrics: Arc<Metrics>,
     pub(crate) max_blob_bytes: u64,
+    /// Beacon device tag → the registered devices that have it (computed once, at start).
+    pub(crate) device_tags: HashMap<eds_proto::frames::DeviceTag, Vec<String>>,
     devices: std::sync::Mutex<HashMap<String, DeviceSlot>>,
 }
 
@@ -228,8 +251,10 @@ impl Gate {
         outbox: Option<Arc<Outbox>>,
         metrics: Arc<Metrics>,
     ) -> Self {
+        let device_tags = crate::frames::device_tags(&registry);
         Gate {
             store,
+            device_tags,
             registry,
             cloud_key,
             cloud_name,

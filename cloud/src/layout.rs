@@ -9,6 +9,8 @@
 //! uploads/{blake3}/{offset:020}-{len:020}      state     a received chunk of a blob upload
 //! outbox/{record_hash}                         state     a flag waiting to be published
 //! delivered/{sink}/{record_hash}               state     marker: the flag reached that sink
+//! flagframes/{device}/{seq:020}/{record_hash}  evidence  a verified flag frame (VDES), as received
+//! beacons/{device}/{seq:020}                   state     an AIS beacon (26 bytes, unauthenticated)
 //! ```
 //!
 //! Sequence numbers and sizes are zero-padded to 20 digits so that lexicographic order is
@@ -83,6 +85,21 @@ pub fn delivered(sink: &str, record_hash: &[u8; 32]) -> String {
     format!("delivered/{sink}/{}", hex::encode(record_hash))
 }
 
+/// Key of a verified flag frame kept as evidence.
+pub fn flag_frame(device: &str, seq: u64, record_hash: &[u8; 32]) -> String {
+    format!("flagframes/{device}/{seq:020}/{}", hex::encode(record_hash))
+}
+
+/// Key of a received beacon naming the record `seq`.
+pub fn beacon(device: &str, seq: u64) -> String {
+    format!("beacons/{device}/{seq:020}")
+}
+
+/// Prefix of a device's beacons.
+pub fn beacons_prefix(device: &str) -> String {
+    format!("beacons/{device}/")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -95,5 +112,12 @@ mod tests {
         assert_eq!(record_seq(&b), Some(10));
         crate::store::validate_key(&a).unwrap();
         crate::store::validate_key(&equivocation("d", 1, &[0xab; 32])).unwrap();
+        crate::store::validate_key(&flag_frame("d", 1, &[0xab; 32])).unwrap();
+        let b = beacon("d", 7);
+        crate::store::validate_key(&b).unwrap();
+        assert!(b.starts_with(&beacons_prefix("d")));
+        assert_eq!(record_seq(&b), Some(7));
+        assert!(!crate::store::is_evidence_key(&b));
+        assert!(crate::store::is_evidence_key(&flag_frame("d", 1, &[0; 32])));
     }
 }

@@ -5,6 +5,7 @@
 //! - [`registry`]: device id → keys (active / revoked).
 //! - [`gate`]: the verification gate and batch ingest (the heart).
 //! - [`blobs`]: resumable, reference-checked blob uploads.
+//! - [`frames`]: the uplink frames: signed VDES flag frames, unauthenticated AIS beacons.
 //! - [`receipts`]: checkpoint countersigning (receipts) and inclusion proofs.
 //! - [`export`]: record ranges and evidence bundles.
 //! - [`api`]: the axum router; [`server`]: wiring and `serve`.
@@ -19,6 +20,7 @@ pub mod blobs;
 pub mod config;
 pub mod export;
 pub mod flags;
+pub mod frames;
 pub mod gate;
 pub mod layout;
 pub mod metrics;

@@ -54,6 +54,26 @@ const HELP: &[(&str, &str)] = &[
         "eds_device_state_loads_total",
         "device chain states rebuilt from the store",
     ),
+    (
+        "eds_flag_frames_total",
+        "flag frames verified and stored, by status (queued, duplicate)",
+    ),
+    (
+        "eds_flag_frames_rejected_total",
+        "flag frames refused, by error code",
+    ),
+    (
+        "eds_beacons_total",
+        "beacons received, by status (stored, duplicate)",
+    ),
+    (
+        "eds_beacons_authenticated_total",
+        "beacons whose record was already stored with their hash prefix when they arrived",
+    ),
+    (
+        "eds_beacons_rejected_total",
+        "beacon uploads refused, by error code",
+    ),
 ];
 
 impl Metrics {

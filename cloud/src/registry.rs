@@ -112,6 +112,11 @@ impl Registry {
             .unwrap_or_default()
     }
 
+    /// The registered device ids, in byte order.
+    pub fn devices(&self) -> impl Iterator<Item = &str> {
+        self.devices.keys().map(String::as_str)
+    }
+
     /// Number of devices.
     pub fn len(&self) -> usize {
         self.devices.len()

@@ -15,6 +15,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use async_trait::async_trait;
+use eds_proto::frames::{FlagFrame, FrameLocation};
 use serde::{Deserialize, Serialize};
 
 use crate::config::FlagsConfig;
@@ -31,7 +32,8 @@ pub use sqs::SqsSink;
 ///
 /// JSON: `{"device_id", "sequence", "timestamp_ms", "location", "deviation_mm", "class",
 /// "record_hash"}`; `location`, `deviation_mm` and `class` are `null` when the record's payload
-/// does not provide them.
+/// does not provide them. An event built from a flag frame (VDES) before its record was stored
+/// also has `"provisional": true`; the field is absent otherwise.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FlagEvent {
     /// Device that wrote the record.
@@ -52,6 +54,10 @@ pub struct FlagEvent {
     pub class: Option<String>,
     /// Lower-case hex BLAKE3 of the encoded record: the identity of the event.
     pub record_hash: String,
+    /// True when the event was built from a signed flag frame whose record the cloud has not
+    /// stored yet: what it says is the device's, but its place in the chain is not verified.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub provisional: bool,
 }
 
 impl FlagEvent {
@@ -82,6 +88,45 @@ impl FlagEvent {
             deviation_mm,
             class,
             record_hash: hex::encode(record_hash),
+            provisional: false,
+        }
+    }
+
+    /// Builds the provisional event of a verified flag frame: the same JSON as the event of
+    /// the flag record it summarises, with `location` as `{"x_m", "y_m", "z_m"}` (local) or
+    /// `{"lat", "lon"}` plus `"alt_m"` when known (WGS84), and `"provisional": true`.
+    pub fn from_frame(frame: &FlagFrame) -> FlagEvent {
+        let location = match frame.location {
+            FrameLocation::Unknown => None,
+            FrameLocation::Local { x_mm, y_mm, z_mm } => Some(serde_json::json!({
+                "x_m": f64::from(x_mm) / 1e3,
+                "y_m": f64::from(y_mm) / 1e3,
+                "z_m": f64::from(z_mm) / 1e3,
+            })),
+            FrameLocation::Wgs84 {
+                lat_e7,
+                lon_e7,
+                alt_mm,
+            } => {
+                let mut l = serde_json::json!({
+                    "lat": f64::from(lat_e7) / 1e7,
+                    "lon": f64::from(lon_e7) / 1e7,
+                });
+                if let Some(alt) = alt_mm {
+                    l["alt_m"] = (f64::from(alt) / 1e3).into();
+                }
+                Some(l)
+            }
+        };
+        FlagEvent {
+            device_id: frame.device_id.as_str().to_owned(),
+            sequence: frame.sequence,
+            timestamp_ms: frame.timestamp_ms,
+            location,
+            deviation_mm: frame.deviation_um.map(|um| f64::from(um) / 1e3),
+            class: frame.class.clone(),
+            record_hash: hex::encode(frame.record_hash),
+            provisional: true,
         }
     }
 

@@ -6,7 +6,9 @@
 //! acknowledged, writes the marker; an entry whose every sink has a marker is deleted. A sink
 //! that is down leaves the entry in place and it is retried on the next pass (at least every
 //! `interval`). Markers are kept after the entry is gone, so a flag enqueued again (an
-//! idempotent re-send of the record) is not published again.
+//! idempotent re-send of the record, or the stored record of a flag that a flag frame
+//! announced first: both use the record hash) is not published again to a sink that has it.
+//! While an entry is still pending, enqueuing the same record hash keeps the first event.
 //!
 //! Several ingest replicas may run their publishers over the same store: an entry may then be
 //! published twice (as after a crash between a sink's ack and its marker), never lost. Every

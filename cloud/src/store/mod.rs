@@ -109,8 +109,11 @@ pub fn validate_key(key: &str) -> Result<(), StoreError> {
     }
 }
 
-/// Whether `key` is evidence: everything except the working-state prefixes `uploads/`,
-/// `outbox/` and `delivered/` of [`crate::layout`]. Evidence keys can never be deleted.
+/// Whether `key` is evidence: everything except the state prefixes `uploads/`, `outbox/`,
+/// `delivered/` and `beacons/` (unauthenticated by design) of [`crate::layout`]. Evidence keys
+/// can never be deleted.
 pub fn is_evidence_key(key: &str) -> bool {
-    !(key.starts_with("uploads/") || key.starts_with("outbox/") || key.starts_with("delivered/"))
+    !["uploads/", "outbox/", "delivered/", "beacons/"]
+        .iter()
+        .any(|p| key.starts_with(p))
 }
