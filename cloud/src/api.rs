@@ -125,6 +125,22 @@ pub fn app(state: AppState) -> Router {
         .with_state(state)
 }
 
+/// Runs a gate call as its own task, so that it completes even when the client goes away
+/// mid-request (hyper then drops the handler): a cut link must never leave a batch half
+/// processed or a device's cached state dropped, which would cost the next request a reload.
+async fn detached<T, F>(s: &AppState, f: impl FnOnce(Arc<Gate>) -> F) -> Result<T, GateError>
+where
+    F: std::future::Future<Output = Result<T, GateError>> + Send + 'static,
+    T: Send + 'static,
+{
+    match tokio::spawn(f(s.gate.clone())).await {
+        Ok(r) => r,
+        Err(e) => Err(GateError::Store(crate::store::StoreError::Backend(
+            format!("request task failed: {e}"),
+        ))),
+    }
+}
+
 async fn unknown_route(uri: axum::http::Uri) -> Response {
     envelope(
         StatusCode::NOT_FOUND,
@@ -205,7 +221,7 @@ async fn submit_records(
     Path(device): Path<String>,
     body: Bytes,
 ) -> ApiResult<Response> {
-    let outcome = s.gate.submit(&device, &body).await?;
+    let outcome = detached(&s, move |g| async move { g.submit(&device, &body).await }).await?;
     Ok(Json(outcome).into_response())
 }
 
@@ -221,12 +237,16 @@ async fn get_records(
     Path(device): Path<String>,
     Query(q): Query<RangeQuery>,
 ) -> ApiResult<Response> {
-    let bytes = s.gate.records_stream(&device, q.from, q.to).await?;
+    let bytes = detached(&s, move |g| async move {
+        g.records_stream(&device, q.from, q.to).await
+    })
+    .await?;
     Ok(([(header::CONTENT_TYPE, RECORDS_MEDIA_TYPE)], bytes).into_response())
 }
 
 async fn head(State(s): State<AppState>, Path(device): Path<String>) -> ApiResult<Response> {
-    match s.gate.head(&device).await? {
+    let d = device.clone();
+    match detached(&s, move |g| async move { g.head(&d).await }).await? {
         Some(h) => Ok(Json(h).into_response()),
         None => Err(GateError::NotFound {
             code: "no_records",
@@ -241,7 +261,12 @@ async fn post_checkpoint(
     Path(device): Path<String>,
     body: String,
 ) -> ApiResult<Response> {
-    Ok(Json(s.gate.countersign(&device, &body).await?).into_response())
+    let receipt = detached(
+        &s,
+        move |g| async move { g.countersign(&device, &body).await },
+    )
+    .await?;
+    Ok(Json(receipt).into_response())
 }
 
 async fn get_checkpoint(
@@ -265,12 +290,16 @@ async fn post_flag_frame(
     Path(device): Path<String>,
     body: Bytes,
 ) -> ApiResult<Response> {
-    let outcome = s.gate.submit_flag_frame(&device, &body).await?;
+    let outcome = detached(&s, move |g| async move {
+        g.submit_flag_frame(&device, &body).await
+    })
+    .await?;
     Ok((StatusCode::ACCEPTED, Json(outcome)).into_response())
 }
 
 async fn post_beacons(State(s): State<AppState>, body: Bytes) -> ApiResult<Response> {
-    Ok(Json(s.gate.submit_beacons(&body).await?).into_response())
+    let outcome = detached(&s, move |g| async move { g.submit_beacons(&body).await }).await?;
+    Ok(Json(outcome).into_response())
 }
 
 #[derive(Debug, Deserialize)]
@@ -300,7 +329,11 @@ async fn proof(
     Path(device): Path<String>,
     Query(q): Query<ProofQuery>,
 ) -> ApiResult<Response> {
-    Ok(Json(s.gate.inclusion_proof(&device, q.sequence, q.size).await?).into_response())
+    let proof = detached(&s, move |g| async move {
+        g.inclusion_proof(&device, q.sequence, q.size).await
+    })
+    .await?;
+    Ok(Json(proof).into_response())
 }
 
 #[derive(Debug, Deserialize)]
@@ -313,7 +346,8 @@ async fn bundle(
     Path(device): Path<String>,
     Query(q): Query<BundleQuery>,
 ) -> ApiResult<Response> {
-    let tar = s.gate.export_bundle(&device, q.to).await?;
+    let d = device.clone();
+    let tar = detached(&s, move |g| async move { g.export_bundle(&d, q.to).await }).await?;
     Ok((
         [
             (header::CONTENT_TYPE, "application/x-tar".to_string()),
@@ -336,7 +370,12 @@ async fn put_chunk(
     Path((hash, offset)): Path<(String, u64)>,
     body: Bytes,
 ) -> ApiResult<Response> {
-    Ok(Json(s.gate.put_chunk(&parse_hash(&hash)?, offset, body).await?).into_response())
+    let hash = parse_hash(&hash)?;
+    let status = detached(&s, move |g| async move {
+        g.put_chunk(&hash, offset, body).await
+    })
+    .await?;
+    Ok(Json(status).into_response())
 }
 
 async fn blob_content(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {

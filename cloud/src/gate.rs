@@ -225,6 +225,9 @@ pub struct Head {
 
 type DeviceSlot = Arc<Mutex<Option<ChainVerifier>>>;
 
+/// Longest wait for a device's state before a request is answered `503`.
+const SLOT_WAIT: std::time::Duration = std::time::Duration::from_secs(20);
+
 /// The gate. Cheap to share (`Arc`).
 #[derive(Debug)]
 pub struct Gate {
@@ -330,6 +333,25 @@ impl Gate {
         Ok(v)
     }
 
+    /// Takes a device's state, waiting at most [`SLOT_WAIT`]: a request stuck on the store
+    /// must not make every later request of the device hang (they get `503` and retry).
+    async fn lock_slot<'s>(
+        &self,
+        device: &str,
+        slot: &'s DeviceSlot,
+    ) -> Result<tokio::sync::MutexGuard<'s, Option<ChainVerifier>>, GateError> {
+        match tokio::time::timeout(SLOT_WAIT, slot.lock()).await {
+            Ok(guard) => Ok(guard),
+            Err(_) => {
+                self.metrics.inc("eds_device_busy_total");
+                tracing::warn!(%device, "device state busy for {SLOT_WAIT:?}: another request holds it");
+                Err(GateError::Store(StoreError::Backend(format!(
+                    "device {device:?} is busy with another request; retry"
+                ))))
+            }
+        }
+    }
+
     /// Appends to `v` the records stored after its head (by another replica), verifying them
     /// as on load. Returns how many were added.
     async fn catch_up(&self, device: &str, v: &mut ChainVerifier) -> Result<u64, GateError> {
@@ -390,7 +412,7 @@ impl Gate {
         f: impl FnOnce(&ChainVerifier) -> T,
     ) -> Result<T, GateError> {
         let slot = self.slot(device)?;
-        let mut guard = slot.lock().await;
+        let mut guard = self.lock_slot(device, &slot).await?;
         self.refresh(device, &mut guard).await?;
         Ok(f(guard.as_ref().expect("loaded")))
     }
@@ -403,7 +425,7 @@ impl Gate {
     /// Verifies and stores a batch (a record stream: docs/formats.md §3).
     pub async fn submit(&self, device: &str, body: &[u8]) -> Result<BatchOutcome, GateError> {
         let slot = self.slot(device)?;
-        let mut guard = slot.lock().await;
+        let mut guard = self.lock_slot(device, &slot).await?;
         if guard.is_none() {
             *guard = Some(self.load(device).await?);
         }
@@ -544,10 +566,12 @@ impl Gate {
                 {
                     Ok(PutOutcome::Created) => status = "stored",
                     Ok(PutOutcome::Exists) => {
-                        // Another replica stored this sequence first: the store decides.
-                        *state = None;
+                        // Another replica (or an earlier, interrupted attempt of this request)
+                        // stored this sequence first: the store decides. The same record keeps
+                        // this state valid; another one is an equivocation.
                         let other = self.store.get(&key).await?.unwrap_or_default();
                         if record_hash(&other) != *hash {
+                            *state = None;
                             let e = self
                                 .equivocation(
                                     device,

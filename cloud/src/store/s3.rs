@@ -110,8 +110,12 @@ impl S3Store {
         let mut loader = aws_config::defaults(BehaviorVersion::latest())
             .region(Region::new(cfg.region.clone()))
             .timeout_config(
+                // Bounded: a request that never completes would hold a device's state (and
+                // with it every request of that device) forever.
                 TimeoutConfig::builder()
                     .connect_timeout(Duration::from_secs(5))
+                    .operation_attempt_timeout(Duration::from_secs(30))
+                    .operation_timeout(Duration::from_secs(90))
                     .build(),
             );
         if let (Ok(id), Ok(secret)) = (
