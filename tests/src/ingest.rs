@@ -531,3 +531,88 @@ pub fn copy_dir(from: &Path, to: &Path) {
 pub fn pubkey_hex(key: &SigningKey) -> String {
     hex::encode(key.verifying_key().as_bytes())
 }
+
+/// `mosquitto_sub -t TOPIC -C COUNT -v -q 1` on the shared broker, known to be subscribed
+/// (SIGKILLed when dropped).
+#[derive(Debug)]
+pub struct Subscriber {
+    child: Child,
+    lines: mpsc::Receiver<(Instant, String)>,
+    /// The topic up to its first wildcard: message lines start with it.
+    prefix: String,
+}
+
+impl Subscriber {
+    /// Subscribes and waits for the broker's SUBACK; the process exits after `count` messages.
+    pub fn start(host: &str, port: u16, topic: &str, count: usize) -> Subscriber {
+        // -d prints the SUBACK (so we know the subscription is in place); stdbuf keeps the
+        // pipe line-buffered.
+        let mut child = Command::new("stdbuf")
+            .args(["-oL", "mosquitto_sub", "-h", host, "-p"])
+            .arg(port.to_string())
+            .args(["-t", topic, "-C"])
+            .arg(count.to_string())
+            .args(["-v", "-d", "-q", "1", "-i"])
+            .arg(unique_name("eds-e2e-sub"))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start mosquitto_sub (apt mosquitto-clients)");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if tx.send((Instant::now(), line)).is_err() {
+                    break;
+                }
+            }
+        });
+        let deadline = Instant::now() + Duration::from_secs(15);
+        loop {
+            match lines.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok((_, l)) if l.contains("received SUBACK") => break,
+                Ok(_) => {}
+                Err(e) => panic!("mosquitto_sub did not subscribe: {e}"),
+            }
+        }
+        let prefix = topic.split(['+', '#']).next().unwrap_or("").to_owned();
+        Subscriber {
+            child,
+            lines,
+            prefix,
+        }
+    }
+
+    /// The next `n` messages as `(arrival, topic, JSON payload)`; panics after `timeout`.
+    pub fn messages(&self, n: usize, timeout: Duration) -> Vec<(Instant, String, Value)> {
+        let deadline = Instant::now() + timeout;
+        let mut out = Vec::new();
+        while out.len() < n {
+            match self
+                .lines
+                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            {
+                Ok((at, l)) if l.starts_with(&self.prefix) && l.contains(' ') => {
+                    let (topic, payload) = l.split_once(' ').expect("-v prints 'topic payload'");
+                    let v = serde_json::from_str(payload)
+                        .unwrap_or_else(|e| panic!("the payload is not JSON ({e}): {payload}"));
+                    out.push((at, topic.to_owned(), v));
+                }
+                Ok(_) => {}
+                Err(e) => panic!(
+                    "{} of {n} messages reached mosquitto_sub within {timeout:?}: {e}",
+                    out.len()
+                ),
+            }
+        }
+        out
+    }
+}
+
+impl Drop for Subscriber {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

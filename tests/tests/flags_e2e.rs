@@ -3,10 +3,7 @@
 //! FIFO queue of moto's SQS. An external `mosquitto_sub` receives the event on
 //! `eds/flags/{device}`, and an SQS receive gets it too; both carry the record hash.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use eds_tests::ingest::*;
 use serde_json::{json, Value};
@@ -55,75 +52,6 @@ print(json.dumps(got))
     serde_json::from_str(out.trim()).expect("the receive script prints JSON")
 }
 
-/// `mosquitto_sub -t eds/flags/{device} -C 1 -v`, known to be subscribed.
-struct Subscriber {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-}
-
-impl Subscriber {
-    fn start(host: &str, port: u16, topic: &str) -> Subscriber {
-        // -d prints the SUBACK (so we know the subscription is in place); stdbuf keeps the
-        // pipe line-buffered.
-        let mut child = Command::new("stdbuf")
-            .args(["-oL", "mosquitto_sub", "-h", host, "-p"])
-            .arg(port.to_string())
-            .args(["-t", topic, "-C", "1", "-v", "-d", "-q", "1", "-i"])
-            .arg(unique_name("eds-e2e-sub"))
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("start mosquitto_sub (apt mosquitto-clients)");
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let deadline = Instant::now() + Duration::from_secs(15);
-        loop {
-            match lines.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-                Ok(l) if l.contains("received SUBACK") => break,
-                Ok(_) => {}
-                Err(e) => panic!("mosquitto_sub did not subscribe: {e}"),
-            }
-        }
-        Subscriber { child, lines }
-    }
-
-    /// The one `topic payload` line it takes.
-    fn message(mut self, timeout: Duration) -> (String, Value) {
-        let deadline = Instant::now() + timeout;
-        loop {
-            match self
-                .lines
-                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
-            {
-                Ok(l) if l.starts_with("eds/flags/") => {
-                    let (topic, payload) = l.split_once(' ').expect("-v prints 'topic payload'");
-                    let v = serde_json::from_str(payload).expect("the payload is JSON");
-                    let status = self.child.wait().unwrap();
-                    assert!(status.success(), "mosquitto_sub exited with {status}");
-                    return (topic.to_owned(), v);
-                }
-                Ok(_) => {}
-                Err(e) => panic!("no flag reached mosquitto_sub within {timeout:?}: {e}"),
-            }
-        }
-    }
-}
-
-impl Drop for Subscriber {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
 #[test]
 fn a_pushed_flag_reaches_mqtt_and_sqs_with_its_record_hash() {
     let s = services();
@@ -160,7 +88,7 @@ fn a_pushed_flag_reaches_mqtt_and_sqs_with_its_record_hash() {
     );
     let cloud = Cloud::start(&config, &dir.join("cloud.log"));
     let topic = format!("eds/flags/{DEVICE}");
-    let sub = Subscriber::start(&s.mqtt_host, s.mqtt_port, &topic);
+    let sub = Subscriber::start(&s.mqtt_host, s.mqtt_port, &topic, 1);
 
     let p = push(&db, &cloud.url, &[]);
     assert_eq!(p.code, 0, "{p:?}\n{}", cloud.log());
@@ -176,7 +104,10 @@ fn a_pushed_flag_reaches_mqtt_and_sqs_with_its_record_hash() {
         assert!(v["timestamp_ms"].as_u64().is_some(), "{v}");
     };
 
-    let (got_topic, event) = sub.message(Duration::from_secs(20));
+    let (_, got_topic, event) = sub
+        .messages(1, Duration::from_secs(20))
+        .pop()
+        .expect("one message");
     assert_eq!(got_topic, topic);
     expected(&event);
 

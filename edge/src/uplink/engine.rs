@@ -129,7 +129,12 @@ impl SyncOptions {
             workers: 4,
             max_batch_records: 500,
             progress_every: Duration::from_secs(1),
-            retry: RetryPolicy::default(),
+            // A cut radio link comes back within seconds: retry soon, never give up.
+            retry: RetryPolicy {
+                min_delay: Duration::from_millis(250),
+                max_delay: Duration::from_secs(10),
+                ..RetryPolicy::default()
+            },
             stop: None,
             give_up_after: Duration::from_secs(600),
         }
@@ -788,7 +793,15 @@ impl Run<'_> {
         self.report.ledger_records = snap.len;
         self.state.ledger_records = snap.len;
         let profile = self.planner.profile().clone();
-        let batch_bytes = profile.chunk_bytes.max(1024);
+        // A record batch goes whole and batches go one after the other (the cloud takes the
+        // chain in order), so a batch should cover about two round trips of the link to keep
+        // it busy, and no more than a chunk-sized piece on links whose chunks are larger.
+        let rtt_s = 2.0 * f64::from(profile.latency_ms) / 1000.0;
+        let two_rtt = (profile.shaped_rate_bytes_per_s() * 2.0 * rtt_s) as usize;
+        let batch_bytes = profile
+            .chunk_bytes
+            .max(two_rtt)
+            .clamp(1024, push::MAX_BATCH_BYTES);
         let mut seq = snap.base;
         let mut batch: Vec<(u64, Vec<u8>)> = Vec::new();
         let mut batch_size = stream::STREAM_MAGIC.len();
