@@ -450,3 +450,65 @@ fn a_killed_sync_resumes_from_what_the_cloud_acknowledged() {
         "the receipt is stored in the ledger"
     );
 }
+
+/// AIS carries nothing but beacons: a sync over it sends one 26-byte beacon per flag and holds
+/// the rest; the cloud lists them as unauthenticated until the chain arrives (over Ethernet
+/// here), which authenticates them.
+#[test]
+fn over_ais_only_beacons_go_and_the_chain_authenticates_them_later() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let device = "robot-mission-3";
+    let (db, key, pubkey, mission) = record_mission(
+        dir,
+        device,
+        &["--hours", "0.5", "--flag-every-s", "600", "--reports", "0"],
+    );
+    let flags = mission["flags"].as_array().unwrap().len();
+    assert_eq!(flags, 3, "{mission}");
+    let config = write_config(
+        &dir.join("cloud.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store")),
+        &[(device, &pubkey)],
+        "",
+    );
+    let cloud = Cloud::start(&config, &dir.join("cloud.log"));
+    let beacons = || -> Vec<Value> {
+        let (code, body) = http_get(&format!("{}/v1/devices/{device}/beacons", cloud.url));
+        assert_eq!(code, 200, "{}", String::from_utf8_lossy(&body));
+        let v: Value = serde_json::from_slice(&body).unwrap();
+        v["beacons"].as_array().unwrap().clone()
+    };
+
+    let (code, report, stderr) = finish(spawn_sync(&db, &cloud.url, &key, &["--link", "ais"]));
+    assert_eq!(code, 0, "{report}\n{stderr}");
+    assert_eq!(report["complete"], false, "{report}");
+    assert!(
+        report["held"].as_str().unwrap().contains("record-headers"),
+        "{report}"
+    );
+    assert_eq!(
+        n(&report, &["classes", "beacon", "bytes_acked"]),
+        26 * flags as u64
+    );
+    assert!(
+        cloud_head(&cloud.url, device).is_none(),
+        "no record went over AIS"
+    );
+    let listed = beacons();
+    assert_eq!(listed.len(), flags);
+    assert!(
+        listed.iter().all(|b| b["authenticated"] == false),
+        "{listed:?}"
+    );
+
+    let (code, report, stderr) = finish(spawn_sync(&db, &cloud.url, &key, &["--link", "ethernet"]));
+    assert_eq!(code, 0, "{report}\n{stderr}");
+    assert_eq!(report["complete"], true, "{report}");
+    let listed = beacons();
+    assert!(
+        listed.iter().all(|b| b["authenticated"] == true),
+        "{listed:?}"
+    );
+}
