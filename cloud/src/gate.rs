@@ -149,7 +149,12 @@ impl GateError {
             GateError::Equivocation { .. } => 409,
             GateError::Checkpoint { code, .. } if *code == "records_missing" => 409,
             GateError::Checkpoint { .. } => 422,
-            GateError::Blob { code, .. } if *code == "blob_too_large" => 413,
+            GateError::Blob { code, .. }
+                if *code == "blob_too_large" || *code == "body_too_large" =>
+            {
+                413
+            }
+            GateError::Blob { code, .. } if *code == "chunk_cut" => 400,
             GateError::Blob { code, .. } if *code == "blob_not_referenced" => 409,
             GateError::Blob { .. } => 422,
             GateError::Uplink { code, .. } => match *code {
@@ -302,30 +307,7 @@ impl Gate {
             .replay_trust(device)
             .ok_or_else(|| GateError::UnknownDevice(device.to_owned()))?;
         let mut v = ChainVerifier::new(trust).without_blob_checks();
-        let prefix = layout::records_prefix(device);
-        let mut after: Option<String> = None;
-        loop {
-            let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
-            let Some(last) = keys.last().cloned() else {
-                break;
-            };
-            for key in &keys {
-                let bytes =
-                    self.store.get(key).await?.ok_or_else(|| {
-                        StoreError::Backend(format!("{key} listed but not readable"))
-                    })?;
-                v.push(&bytes, &NoBlobs)
-                    .map_err(|error| GateError::StoredChainInvalid {
-                        device: device.to_owned(),
-                        error: Box::new(error),
-                    })?;
-            }
-            after = Some(last);
-        }
-        v.flush().map_err(|error| GateError::StoredChainInvalid {
-            device: device.to_owned(),
-            error: Box::new(error),
-        })?;
+        self.catch_up(device, &mut v).await?;
         for k in self.registry.revoked(device) {
             v.revoke_key(&k);
         }

@@ -42,6 +42,24 @@ async fn json(
     (s, v)
 }
 
+/// `GET …/bundle` of `d`, unpacked and verified with `d`'s key: the report of a valid bundle.
+async fn fetch_and_verify_bundle(
+    app: &axum::Router,
+    d: &Device,
+) -> eds_shared::bundle::BundleReport {
+    let (s, tar) = call(app, "GET", &format!("/v1/devices/{}/bundle", d.id), vec![]).await;
+    assert_eq!(s, StatusCode::OK);
+    let out = tempfile::tempdir().unwrap();
+    tar::Archive::new(tar.as_slice())
+        .unpack(out.path())
+        .unwrap();
+    let mut trust = TrustedKeys::new();
+    trust.insert(d.key.verifying_key(), KeyStatus::Active);
+    let report = eds_shared::bundle::verify_bundle(&out.path().join("bundle"), &trust).unwrap();
+    assert!(report.valid, "{:?}", report.failure);
+    report
+}
+
 fn err_code(v: &serde_json::Value) -> &str {
     v["error"]["code"].as_str().unwrap_or("<none>")
 }
@@ -143,16 +161,7 @@ async fn happy_path_duplicates_blobs_receipt_bundle_and_restart() {
         .unwrap();
 
     // Bundle export → eds-verify's library says valid with the device key.
-    let (s, tar) = call(&app, "GET", "/v1/devices/robot-7/bundle", vec![]).await;
-    assert_eq!(s, StatusCode::OK);
-    let out = tempfile::tempdir().unwrap();
-    tar::Archive::new(tar.as_slice())
-        .unpack(out.path())
-        .unwrap();
-    let mut trust = TrustedKeys::new();
-    trust.insert(d.key.verifying_key(), KeyStatus::Active);
-    let report = eds_shared::bundle::verify_bundle(&out.path().join("bundle"), &trust).unwrap();
-    assert!(report.valid, "{:?}", report.failure);
+    let report = fetch_and_verify_bundle(&app, &d).await;
     assert_eq!(report.records_verified, 5);
 
     // Restart: a new gate over the same store rebuilds the head from the store.
@@ -570,16 +579,7 @@ async fn a_stale_replica_reads_what_another_stored() {
     )
     .await;
     assert_eq!(s, StatusCode::OK, "{v}");
-    let (s, tar) = call(&b, "GET", "/v1/devices/robot-7/bundle", vec![]).await;
-    assert_eq!(s, StatusCode::OK);
-    let out = tempfile::tempdir().unwrap();
-    tar::Archive::new(tar.as_slice())
-        .unpack(out.path())
-        .unwrap();
-    let mut trust = TrustedKeys::new();
-    trust.insert(d.key.verifying_key(), KeyStatus::Active);
-    let report = eds_shared::bundle::verify_bundle(&out.path().join("bundle"), &trust).unwrap();
-    assert!(report.valid, "{:?}", report.failure);
+    let report = fetch_and_verify_bundle(&b, &d).await;
     assert_eq!(
         (report.records_verified, report.checkpoint_size),
         (5, Some(5))
@@ -715,4 +715,88 @@ async fn a_flag_stored_without_any_sink_waits_in_the_outbox() {
     // A publisher pass without sinks keeps it.
     service.outbox.run_once().await.unwrap();
     assert!(store.get(&key).await.unwrap().is_some(), "{key} dropped");
+}
+
+/// A chunk cut in the middle (the client's link dropped) is kept as far as it arrived, so the
+/// retry sends only the rest; a chunk above the limit is `413 body_too_large`. Over a real
+/// socket: the cut needs a connection to break.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_cut_chunk_keeps_what_arrived() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempfile::tempdir().unwrap();
+    let d = five_records();
+    let gate = local_gate(dir.path(), &[d.registry_entry("active")]);
+    let app = router(gate);
+    let (s, _) = json(&app, "POST", "/v1/devices/robot-7/records", batch(&d, 0..5)).await;
+    assert_eq!(s, StatusCode::OK);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move { axum::serve(listener, app.clone()).await.unwrap() });
+    let blob = d.blobs.iter().max_by_key(|b| b.len()).unwrap();
+    let h = hex::encode(eds_shared::sign::blob_hash(blob));
+
+    // Announce 40,000 bytes, send 30,000, then close the connection.
+    let mut conn = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let head = format!(
+        "PUT /v1/blobs/{h}/chunks/0 HTTP/1.1\r\nhost: x\r\ncontent-type: application/octet-stream\r\ncontent-length: 40000\r\n\r\n"
+    );
+    conn.write_all(head.as_bytes()).await.unwrap();
+    conn.write_all(&blob[..30_000]).await.unwrap();
+    conn.flush().await.unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    drop(conn); // closes before the announced length: the body ends early
+
+    let status = |h: String| async move {
+        let mut c = tokio::net::TcpStream::connect(addr).await.unwrap();
+        c.write_all(
+            format!("GET /v1/blobs/{h} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
+                .as_bytes(),
+        )
+        .await
+        .unwrap();
+        let mut out = String::new();
+        c.read_to_string(&mut out).await.unwrap();
+        let body = out.split("\r\n\r\n").nth(1).unwrap_or_default().to_owned();
+        serde_json::from_str::<serde_json::Value>(&body).unwrap()
+    };
+    let mut v = serde_json::Value::Null;
+    for _ in 0..50 {
+        v = status(h.clone()).await;
+        if v["received"] != serde_json::json!([]) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert_eq!(v["received"], serde_json::json!([[0, 30_000]]), "{v}");
+
+    // The rest (in chunks under the limit) completes the blob.
+    let again = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let mut v = serde_json::Value::Null;
+    for off in (30_000..blob.len()).step_by(60_000) {
+        let end = (off + 60_000).min(blob.len());
+        let (s, answer) = json(
+            &again,
+            "PUT",
+            &format!("/v1/blobs/{h}/chunks/{off}"),
+            blob[off..end].to_vec(),
+        )
+        .await;
+        assert_eq!(s, StatusCode::OK, "{answer}");
+        v = answer;
+    }
+    assert_eq!(v["complete"], true, "{v}");
+
+    // Above the chunk limit (64 KiB in these tests).
+    let (s, v) = json(
+        &router(local_gate(dir.path(), &[d.registry_entry("active")])),
+        "PUT",
+        &format!("/v1/blobs/{h}/chunks/0"),
+        vec![0u8; 70_000],
+    )
+    .await;
+    assert_eq!(
+        (s, v["error"]["code"].as_str()),
+        (StatusCode::PAYLOAD_TOO_LARGE, Some("body_too_large")),
+        "{v}"
+    );
 }

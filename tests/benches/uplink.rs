@@ -141,16 +141,20 @@ fn goodput(profile: &LinkProfile, len: usize, speedup: u64, schedule: Schedule) 
         },
     )
     .unwrap();
+    // Time-compressed: rate and chunk scale together, so a chunk takes as long as on the real
+    // link and the round trip weighs the same.
     let profiles = s.dir.join("profiles.toml");
     std::fs::write(
         &profiles,
         format!(
-            "[profiles.{}]\nrate_bps = {}\n",
+            "[profiles.{}]\nrate_bps = {}\nchunk_bytes = {}\n",
             profile.name,
-            profile.rate_bps * speedup
+            profile.rate_bps * speedup,
+            profile.chunk_bytes as u64 * speedup
         ),
     )
     .unwrap();
+    let before = sim.stats();
     let report = sync_once(
         &db,
         &sim.url(),
@@ -163,20 +167,34 @@ fn goodput(profile: &LinkProfile, len: usize, speedup: u64, schedule: Schedule) 
         ],
     );
     let stats = sim.stats();
-    let capacity = stats.uplink.capacity.unwrap_or(u64::MAX) as f64;
-    let ratio = acked(&report) as f64 / capacity;
+    let capacity =
+        (stats.uplink.capacity.unwrap_or(u64::MAX) - before.uplink.capacity.unwrap_or(0)) as f64;
+    let payload = acked(&report);
+    // Whole run: the payload over what the link could carry while `eds sync` ran (its start-up
+    // round trips and the receipt included). Transfer: from the first to the last
+    // acknowledgement of the blob, over the link's capacity in that time.
+    let run = payload as f64 / capacity;
+    let c = &report["classes"]["reports"];
+    let window_s = (c["last_ack_ms"].as_f64().unwrap_or(0.0)
+        - c["first_ack_ms"].as_f64().unwrap_or(0.0))
+        / 1000.0;
+    let chunk = (profile.chunk_bytes as u64 * speedup).min(len as u64);
+    let transfer = (payload.saturating_sub(chunk)) as f64
+        / (window_s * rate as f64 * stats.uptime_fraction).max(1.0);
     (
-        ratio,
+        transfer,
         serde_json::json!({
             "profile": profile.name,
+            "speedup": speedup,
             "shaped_bytes_per_s": rate,
-            "payload_bytes": acked(&report),
-            "link_capacity_bytes": capacity,
+            "payload_bytes": payload,
+            "run_s": stats.elapsed_s - before.elapsed_s,
+            "run_ratio": run,
+            "transfer_s": window_s,
+            "transfer_ratio": transfer,
             "uptime": stats.uptime_fraction,
             "cuts": stats.cuts,
-            "elapsed_s": stats.elapsed_s,
-            "goodput_ratio": ratio,
-            "lost_in_cuts": report["classes"]["reports"]["bytes_failed"],
+            "bytes_lost_in_cuts": c["bytes_failed"],
         }),
     )
 }
@@ -308,15 +326,16 @@ fn main() {
     );
 
     println!("\n## goodput ÷ shaped rate, with cuts (target ≥ 0.90)");
+    // (profile, payload bytes, time compression): about 40 s of link time each in full runs.
     let cases: &[(&str, usize, u64)] = if quick {
         &[("vdes-ter", 200_000, 4), ("ethernet", 20_000_000, 1)]
     } else {
         &[
-            ("vdes-ter", 600_000, 2),
-            ("s-vdes", 300_000, 4),
-            ("vsat", 6_000_000, 2),
-            ("starlink-maritime", 60_000_000, 1),
-            ("ethernet", 150_000_000, 1),
+            ("vdes-ter", 1_200_000, 2),
+            ("s-vdes", 1_000_000, 4),
+            ("vsat", 7_000_000, 1),
+            ("starlink-maritime", 150_000_000, 1),
+            ("ethernet", 200_000_000, 1),
         ]
     };
     for &(name, len, speedup) in cases {
@@ -333,7 +352,7 @@ fn main() {
         ] {
             let (ratio, detail) = goodput(p, len, speedup, schedule);
             println!(
-                "{name:<18} {label:<20} goodput/capacity = {ratio:.3} {}  {detail}",
+                "{name:<18} {label:<20} transfer goodput/capacity = {ratio:.3} {}  {detail}",
                 if ratio >= 0.9 { "ok" } else { "MISSED" }
             );
         }

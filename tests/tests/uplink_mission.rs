@@ -318,7 +318,8 @@ fn a_four_hour_mission_syncs_over_a_cut_vdes_link_then_docks_onto_ethernet() {
         docked - started
     );
 
-    // No acknowledged byte sent twice: per class, sent − failed = acknowledged = the mission's.
+    // No acknowledged byte sent twice: per class, what was sent minus what cut requests lost
+    // (less what the cloud kept of cut chunks) is what was acknowledged, the mission's bytes.
     let want_bytes = [
         ("reports", n(&mission, &["json_bytes"])),
         ("heatmaps", n(&mission, &["png_bytes"])),
@@ -328,7 +329,7 @@ fn a_four_hour_mission_syncs_over_a_cut_vdes_link_then_docks_onto_ethernet() {
         let c = &report["classes"][class];
         assert_eq!(n(c, &["bytes_acked"]), total, "{class}: {c}");
         assert_eq!(
-            n(c, &["bytes_sent"]) - n(c, &["bytes_failed"]),
+            n(c, &["bytes_sent"]) - n(c, &["bytes_failed"]) + n(c, &["bytes_salvaged"]),
             total,
             "{class}: {c}"
         );

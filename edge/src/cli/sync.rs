@@ -84,7 +84,8 @@ struct SyncRunArgs {
     /// One pass, then exit (the default).
     #[arg(long)]
     once: bool,
-    /// Requests in flight at most (one is kept for alerts).
+    /// Requests in flight at least (more when the link's round trip needs them; one is kept
+    /// for alerts).
     #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(2..=64))]
     workers: u32,
     /// Records per batch at most (batches are also cut at the link's chunk size).

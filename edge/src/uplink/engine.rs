@@ -15,7 +15,8 @@
 //!    becomes record batches sized to the link's chunk (class `record-headers`, each after the
 //!    previous one); blobs become chunked items of their class, each after the batch holding
 //!    its record.
-//! 4. **Send.** Up to `workers` requests in flight, one worker kept free for alerts so a flag
+//! 4. **Send.** Enough requests in flight to fill the link's round trip
+//!    ([`requests_in_flight`], at least `workers`), one kept free for alerts so a flag
 //!    never waits behind bulk. Transient failures (no answer, 5xx, a cut link) go back to the
 //!    planner, which retries with jittered backoff; a refusal that retrying cannot fix
 //!    (`equivocation`, a verification failure) stops the sync with that error.
@@ -101,7 +102,8 @@ pub struct SyncOptions {
     pub refresh: Duration,
     /// How often to re-read the link source.
     pub link_poll: Duration,
-    /// Requests in flight at most (one is kept for alerts).
+    /// Requests in flight at least (more on links with a large bandwidth-delay product; one
+    /// is kept for alerts).
     pub workers: usize,
     /// Records per batch at most (batches are also cut at the link's chunk size).
     pub max_batch_records: usize,
@@ -197,6 +199,9 @@ pub struct ClassCounters {
     pub bytes_acked: u64,
     /// Payload bytes sent whose request failed (in flight when the link broke).
     pub bytes_failed: u64,
+    /// Of those, bytes the cloud kept from cut chunks (acknowledged by the status asked after
+    /// the failure, so never sent again).
+    pub bytes_salvaged: u64,
     /// Wall time of the first acknowledgement in this run, ms since the start.
     pub first_ack_ms: Option<u64>,
     /// Wall time of the last acknowledgement, ms since the start.
@@ -368,9 +373,9 @@ enum Job {
         offset: u64,
         len: u64,
     },
-    Probe {
-        hash: Hash,
-    },
+    /// Asks what the cloud holds of a blob: before planning it (`item: None`), or after one of
+    /// its chunks failed (the cloud keeps what arrived of a cut chunk).
+    Probe { hash: Hash, item: Option<ItemId> },
 }
 
 enum Done {
@@ -382,6 +387,7 @@ enum Done {
     },
     Probed {
         hash: Hash,
+        item: Option<ItemId>,
         result: Result<BlobStatus, ClientError>,
     },
 }
@@ -450,8 +456,9 @@ fn read_range(path: &Path, offset: u64, len: u64) -> std::io::Result<Vec<u8>> {
 
 fn run_job(client: &Client, device: &str, job: Job) -> Done {
     match job {
-        Job::Probe { hash } => Done::Probed {
+        Job::Probe { hash, item } => Done::Probed {
             hash,
+            item,
             result: client.blob_status(&hash),
         },
         Job::Send {
@@ -595,7 +602,7 @@ impl Engine {
         }
 
         // Workers.
-        let workers = opts.workers.max(2);
+        let workers = MAX_WORKERS.max(opts.workers);
         let (job_tx, job_rx) = mpsc::channel::<Job>();
         let job_rx = Arc::new(Mutex::new(job_rx));
         let (done_tx, done_rx) = mpsc::channel::<Done>();
@@ -689,7 +696,7 @@ struct Run<'a> {
     blobs_known: HashSet<Hash>,
     /// Blobs whose status is being probed before they are planned.
     blob_waiting: HashMap<Hash, BlobInfo>,
-    probes: Vec<Hash>,
+    probes: Vec<(Hash, Option<ItemId>)>,
     probes_in_flight: usize,
     in_flight: usize,
     alerts_in_flight: usize,
@@ -841,7 +848,7 @@ impl Run<'_> {
                     if seq < self.cloud_next {
                         // The cloud holds the record: ask what it has of the blob first.
                         self.blob_waiting.insert(b.blake3, info);
-                        self.probes.push(b.blake3);
+                        self.probes.push((b.blake3, None));
                     } else {
                         // Planned after its record's batch, which is made below.
                         new_blobs.push((b.blake3, info));
@@ -982,7 +989,49 @@ impl Run<'_> {
 
     fn on_done(&mut self, done: Done, events: &mut dyn FnMut(&SyncEvent)) -> Result<(), SyncError> {
         match done {
-            Done::Probed { hash, result } => {
+            Done::Probed {
+                item: Some(id),
+                result,
+                ..
+            } => {
+                // After a failed chunk: acknowledge what the cloud kept of it.
+                self.probes_in_flight -= 1;
+                if let (Ok(status), Some(Work::Blob { length, .. })) =
+                    (result, self.works.get(&id).cloned())
+                {
+                    let ranges: Vec<(u64, u64)> = if status.complete {
+                        vec![(0, length)]
+                    } else {
+                        status
+                            .received
+                            .iter()
+                            .map(|r| (r[0], r[1] - r[0]))
+                            .collect()
+                    };
+                    let class = self.planner.item(id).map_or(Class::Bulk, |i| i.class);
+                    let mut new_bytes = 0;
+                    let mut complete = false;
+                    for (o, l) in ranges {
+                        if l > 0 {
+                            if let Ok(out) = self.planner.ack(id, o, l) {
+                                new_bytes += out.new_bytes;
+                                complete |= out.complete;
+                            }
+                        }
+                    }
+                    let c = self.counters(class);
+                    c.bytes_acked += new_bytes;
+                    c.bytes_salvaged += new_bytes;
+                    if complete {
+                        c.items_done += 1;
+                    }
+                }
+            }
+            Done::Probed {
+                hash,
+                item: None,
+                result,
+            } => {
                 self.probes_in_flight -= 1;
                 let Some(info) = self.blob_waiting.remove(&hash) else {
                     return Ok(());
@@ -992,7 +1041,7 @@ impl Run<'_> {
                     Ok(status) => self.add_blob(hash, info, Some(&status)),
                     Err(e) if transient(&e) => {
                         self.blob_waiting.insert(hash, info);
-                        self.probes.push(hash);
+                        self.probes.push((hash, None));
                         self.report.failures += 1;
                     }
                     Err(e) => {
@@ -1076,6 +1125,10 @@ impl Run<'_> {
                         let what = describe(&work, offset, len);
                         if transient(&e) {
                             self.report.failures += 1;
+                            if let Work::Blob { hash, .. } = &work {
+                                // The cloud may have kept part of the chunk: ask before the retry.
+                                self.probes.push((*hash, Some(id)));
+                            }
                             events(&SyncEvent::Retry {
                                 what,
                                 error: e.to_string(),
@@ -1107,19 +1160,7 @@ impl Run<'_> {
         let now = self.engine.now();
         let stats = self.planner.stats(now);
         self.state.cloud_records = self.cloud_next;
-        self.state.classes.clear();
-        for c in stats.classes {
-            self.state.classes.insert(
-                c.class.as_str().to_owned(),
-                ClassProgress {
-                    pending_bytes: c.pending_bytes,
-                    acked_bytes: c.acked_bytes,
-                    pending_items: c.items as u64,
-                    eta_s: c.eta_ms.map(|ms| ms as f64 / 1000.0),
-                    carried: c.carried,
-                },
-            );
-        }
+        self.state.classes = class_progress(&stats);
         self.state.updated_ms = now_ms();
         let _ = self.state.save(&self.engine.access.dir());
     }
@@ -1133,22 +1174,7 @@ impl Run<'_> {
             link: link.to_owned(),
             shaped_rate_bytes_per_s: stats.rate_bytes_per_s,
             goodput_bytes_per_s: acked as f64 / secs,
-            classes: stats
-                .classes
-                .iter()
-                .map(|c| {
-                    (
-                        c.class.as_str().to_owned(),
-                        ClassProgress {
-                            pending_bytes: c.pending_bytes,
-                            acked_bytes: c.acked_bytes,
-                            pending_items: c.items as u64,
-                            eta_s: c.eta_ms.map(|ms| ms as f64 / 1000.0),
-                            carried: c.carried,
-                        },
-                    )
-                })
-                .collect(),
+            classes: class_progress(&stats),
             blocked,
         }
     }
@@ -1164,7 +1190,6 @@ impl Run<'_> {
         events: &mut dyn FnMut(&SyncEvent),
     ) -> Result<(), SyncError> {
         let opts = &self.engine.options;
-        let workers = opts.workers.max(2);
         let mut last_progress = Instant::now();
         let mut last_refresh = Instant::now();
         let mut stuck_since: Option<Instant> = None;
@@ -1221,12 +1246,15 @@ impl Run<'_> {
                 self.refresh(false, events)?;
                 last_refresh = Instant::now();
             }
+            let workers = requests_in_flight(&link, opts.workers);
             // Probes go first (they are small and decide what is sent).
             while self.in_flight + self.probes_in_flight < workers - 1 {
-                let Some(hash) = self.probes.pop() else { break };
+                let Some((hash, item)) = self.probes.pop() else {
+                    break;
+                };
                 self.probes_in_flight += 1;
                 job_tx
-                    .send(Job::Probe { hash })
+                    .send(Job::Probe { hash, item })
                     .map_err(|_| SyncError::Local("uplink workers stopped".into()))?;
             }
             if last_progress.elapsed() >= opts.progress_every {
@@ -1389,6 +1417,39 @@ impl Run<'_> {
         }
         Ok(())
     }
+}
+
+/// Per class progress from the planner's statistics, by class name.
+fn class_progress(stats: &super::planner::Stats) -> BTreeMap<String, ClassProgress> {
+    stats
+        .classes
+        .iter()
+        .map(|c| {
+            (
+                c.class.as_str().to_owned(),
+                ClassProgress {
+                    pending_bytes: c.pending_bytes,
+                    acked_bytes: c.acked_bytes,
+                    pending_items: c.items as u64,
+                    eta_s: c.eta_ms.map(|ms| ms as f64 / 1000.0),
+                    carried: c.carried,
+                },
+            )
+        })
+        .collect()
+}
+
+/// Worker threads started (the link decides how many are used at a time).
+const MAX_WORKERS: usize = 16;
+
+/// Requests in flight at most on `link`: enough chunks to cover a round trip of the link
+/// (bandwidth-delay product) plus one being answered and one kept for alerts, at least
+/// `configured`, and no more than [`MAX_WORKERS`] unless `configured` says so.
+pub fn requests_in_flight(link: &LinkProfile, configured: usize) -> usize {
+    let rtt_s = 2.0 * f64::from(link.latency_ms) / 1000.0;
+    let bdp = link.shaped_rate_bytes_per_s() * rtt_s;
+    let chunks = (bdp / link.chunk_bytes.max(1) as f64).ceil() as usize;
+    (chunks + 2).clamp(2, MAX_WORKERS).max(configured)
 }
 
 fn describe(work: &Work, offset: u64, len: u64) -> String {
