@@ -862,6 +862,7 @@ components:
                 - stored_receipt_unverifiable
                 - bad_request
                 - body_too_large
+                - chunk_cut
                 - no_such_route
                 - method_not_allowed
                 - unsupported_media_type
