@@ -57,6 +57,10 @@ enum SyncCommand {
 
 #[derive(Debug, Args)]
 struct SyncRunArgs {
+    /// A TOML file with any of `url`, `db`, `key`, `link` / `link_file` / `link_url`,
+    /// `workers`, `batch_records` and `[profiles.NAME]` tables; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Ledger directory.
     #[arg(long)]
     db: Option<PathBuf>,
@@ -84,13 +88,13 @@ struct SyncRunArgs {
     /// One pass, then exit (the default).
     #[arg(long)]
     once: bool,
-    /// Requests in flight at least (more when the link's round trip needs them; one is kept
-    /// for alerts).
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(2..=64))]
-    workers: u32,
-    /// Records per batch at most (batches are also cut at the link's chunk size).
-    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u32).range(1..))]
-    batch_records: u32,
+    /// Requests in flight at least (default 4; more when the link's round trip needs them; one
+    /// is kept for alerts).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(2..=64))]
+    workers: Option<u32>,
+    /// Records per batch at most (default 500; batches are also cut to the link).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    batch_records: Option<u32>,
     /// Without --watch: give up after the link was down (or nothing moved) this many seconds.
     #[arg(long, default_value_t = 600)]
     give_up_after_s: u64,
@@ -121,23 +125,69 @@ fn load_profiles(path: Option<&PathBuf>) -> Result<Profiles> {
     }
 }
 
+/// `eds sync --config FILE`.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SyncFile {
+    url: Option<String>,
+    db: Option<PathBuf>,
+    key: Option<PathBuf>,
+    link: Option<String>,
+    link_file: Option<PathBuf>,
+    link_url: Option<String>,
+    workers: Option<u32>,
+    batch_records: Option<u32>,
+    #[serde(default)]
+    profiles: std::collections::BTreeMap<String, toml::Table>,
+}
+
 fn sync(a: SyncRunArgs) -> Result<ExitCode> {
-    let db = a.db.context("--db is required")?;
-    let url = a.url.context("--url is required")?;
+    let file: SyncFile = match &a.config {
+        None => SyncFile::default(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading the sync config {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("sync config {}", p.display()))?
+        }
+    };
+    let db =
+        a.db.or(file.db)
+            .context("--db (or `db` in --config) is required")?;
+    let url = a
+        .url
+        .or(file.url)
+        .context("--url (or `url` in --config) is required")?;
     let link = match (a.link, a.link_file, a.link_url) {
         (Some(n), _, _) => LinkSource::Fixed(n),
         (_, Some(f), _) => LinkSource::File(f),
         (_, _, Some(u)) => LinkSource::Endpoint(u),
-        _ => LinkSource::Fixed("ethernet".into()),
+        _ => match (file.link, file.link_file, file.link_url) {
+            (Some(n), _, _) => LinkSource::Fixed(n),
+            (_, Some(f), _) => LinkSource::File(f),
+            (_, _, Some(u)) => LinkSource::Endpoint(u),
+            _ => LinkSource::Fixed("ethernet".into()),
+        },
     };
     let mut options = SyncOptions::new(url, link);
     options.profiles = load_profiles(a.profiles.as_ref())?;
-    if let Some(k) = &a.key {
+    if !file.profiles.is_empty() {
+        let what = a
+            .config
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        options
+            .profiles
+            .apply_tables(file.profiles)
+            .with_context(|| format!("profiles in the sync config {what}"))?;
+    }
+    if let Some(k) = a.key.as_ref().or(file.key.as_ref()) {
         options.key = Some(eds_shared::keys::read_secret_key(k)?);
     }
     options.watch = a.watch;
-    options.workers = a.workers as usize;
-    options.max_batch_records = a.batch_records as usize;
+    options.workers = a.workers.or(file.workers).unwrap_or(4).clamp(2, 64) as usize;
+    options.max_batch_records =
+        a.batch_records.or(file.batch_records).unwrap_or(500).max(1) as usize;
     options.give_up_after = Duration::from_secs(a.give_up_after_s);
     options.progress_every = Duration::from_secs_f64(a.progress_s.max(0.05));
     let stop = Arc::new(AtomicBool::new(false));

@@ -311,8 +311,17 @@ impl Profiles {
                 None => e.message().trim().to_owned(),
             })
         })?;
+        self.apply_tables(file.profiles)
+    }
+
+    /// Applies `[profiles.NAME]` tables already parsed (e.g. from a larger config file), with the
+    /// rules of [`Profiles::apply_toml`].
+    pub fn apply_tables(
+        &mut self,
+        tables: BTreeMap<String, toml::Table>,
+    ) -> Result<(), ProfileError> {
         let mut next = self.profiles.clone();
-        for (name, table) in file.profiles {
+        for (name, table) in tables {
             if let Some(key) = table.keys().find(|k| !FIELDS.contains(&k.as_str())) {
                 return Err(ProfileError::UnknownKey {
                     profile: name,
