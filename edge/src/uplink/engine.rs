@@ -696,7 +696,8 @@ struct Run<'a> {
     blobs_known: HashSet<Hash>,
     /// Blobs whose status is being probed before they are planned.
     blob_waiting: HashMap<Hash, BlobInfo>,
-    probes: Vec<(Hash, Option<ItemId>)>,
+    /// Blob status requests to send: `(hash, item, not before)`.
+    probes: Vec<(Hash, Option<ItemId>, Instant)>,
     probes_in_flight: usize,
     in_flight: usize,
     alerts_in_flight: usize,
@@ -848,7 +849,7 @@ impl Run<'_> {
                     if seq < self.cloud_next {
                         // The cloud holds the record: ask what it has of the blob first.
                         self.blob_waiting.insert(b.blake3, info);
-                        self.probes.push((b.blake3, None));
+                        self.probes.push((b.blake3, None, Instant::now()));
                     } else {
                         // Planned after its record's batch, which is made below.
                         new_blobs.push((b.blake3, info));
@@ -990,12 +991,19 @@ impl Run<'_> {
     fn on_done(&mut self, done: Done, events: &mut dyn FnMut(&SyncEvent)) -> Result<(), SyncError> {
         match done {
             Done::Probed {
+                hash,
                 item: Some(id),
                 result,
-                ..
             } => {
-                // After a failed chunk: acknowledge what the cloud kept of it.
+                // After a failed chunk: acknowledge what the cloud kept of it. While the link
+                // is still down, ask again shortly (the chunk's own retry backs off longer).
                 self.probes_in_flight -= 1;
+                if matches!(&result, Err(e) if transient(e))
+                    && self.planner.is_complete(id) == Some(false)
+                {
+                    self.probes
+                        .push((hash, Some(id), Instant::now() + PROBE_RETRY));
+                }
                 if let (Ok(status), Some(Work::Blob { length, .. })) =
                     (result, self.works.get(&id).cloned())
                 {
@@ -1041,7 +1049,7 @@ impl Run<'_> {
                     Ok(status) => self.add_blob(hash, info, Some(&status)),
                     Err(e) if transient(&e) => {
                         self.blob_waiting.insert(hash, info);
-                        self.probes.push((hash, None));
+                        self.probes.push((hash, None, Instant::now() + PROBE_RETRY));
                         self.report.failures += 1;
                     }
                     Err(e) => {
@@ -1127,7 +1135,7 @@ impl Run<'_> {
                             self.report.failures += 1;
                             if let Work::Blob { hash, .. } = &work {
                                 // The cloud may have kept part of the chunk: ask before the retry.
-                                self.probes.push((*hash, Some(id)));
+                                self.probes.push((*hash, Some(id), Instant::now()));
                             }
                             events(&SyncEvent::Retry {
                                 what,
@@ -1249,9 +1257,11 @@ impl Run<'_> {
             let workers = requests_in_flight(&link, opts.workers);
             // Probes go first (they are small and decide what is sent).
             while self.in_flight + self.probes_in_flight < workers - 1 {
-                let Some((hash, item)) = self.probes.pop() else {
+                let now = Instant::now();
+                let Some(i) = self.probes.iter().position(|p| p.2 <= now) else {
                     break;
                 };
+                let (hash, item, _) = self.probes.swap_remove(i);
                 self.probes_in_flight += 1;
                 job_tx
                     .send(Job::Probe { hash, item })
@@ -1438,6 +1448,9 @@ fn class_progress(stats: &super::planner::Stats) -> BTreeMap<String, ClassProgre
         })
         .collect()
 }
+
+/// Pause before a blob status request that failed is sent again.
+const PROBE_RETRY: Duration = Duration::from_millis(200);
 
 /// Worker threads started (the link decides how many are used at a time).
 const MAX_WORKERS: usize = 16;
