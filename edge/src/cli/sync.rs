@@ -88,7 +88,7 @@ struct SyncRunArgs {
     /// One pass, then exit (the default).
     #[arg(long)]
     once: bool,
-    /// Requests in flight at least (default 4; more when the link's round trip needs them; one
+    /// Requests in flight at least (default 2; more when the link's round trip needs them; one
     /// is kept for alerts).
     #[arg(long, value_parser = clap::value_parser!(u32).range(2..=64))]
     workers: Option<u32>,
@@ -185,7 +185,7 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
         options.key = Some(eds_shared::keys::read_secret_key(k)?);
     }
     options.watch = a.watch;
-    options.workers = a.workers.or(file.workers).unwrap_or(4).clamp(2, 64) as usize;
+    options.workers = a.workers.or(file.workers).unwrap_or(2).clamp(2, 64) as usize;
     options.max_batch_records =
         a.batch_records.or(file.batch_records).unwrap_or(500).max(1) as usize;
     options.give_up_after = Duration::from_secs(a.give_up_after_s);

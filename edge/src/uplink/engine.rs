@@ -128,7 +128,7 @@ impl SyncOptions {
             watch: false,
             refresh: Duration::from_secs(1),
             link_poll: Duration::from_millis(500),
-            workers: 4,
+            workers: 2,
             max_batch_records: 500,
             progress_every: Duration::from_secs(1),
             // A cut radio link comes back within seconds: retry soon, never give up.
@@ -1456,8 +1456,9 @@ const PROBE_RETRY: Duration = Duration::from_millis(200);
 const MAX_WORKERS: usize = 16;
 
 /// Requests in flight at most on `link`: enough chunks to cover a round trip of the link
-/// (bandwidth-delay product) plus one being answered and one kept for alerts, at least
-/// `configured`, and no more than [`MAX_WORKERS`] unless `configured` says so.
+/// (bandwidth-delay product) plus one, and one kept for alerts; no more, since bytes queued
+/// beyond the round trip only wait in buffers and are lost when the link is cut. At least
+/// `configured` (default 2), otherwise at most [`MAX_WORKERS`].
 pub fn requests_in_flight(link: &LinkProfile, configured: usize) -> usize {
     let rtt_s = 2.0 * f64::from(link.latency_ms) / 1000.0;
     let bdp = link.shaped_rate_bytes_per_s() * rtt_s;

@@ -28,7 +28,7 @@
 //! | `shore-wifi` | 20 000 000 | 0.6 | 1 500 000 | 5 ms | 1 MiB | 8 MiB | — | 0 | all but beacon |
 //! | `vdes-ter` | 307 200 | 0.4 | 15 360 | 300 ms | 8 KiB | 256 B | — | 0 | flag-frame, record-headers, reports, heatmaps |
 //! | `s-vdes` | 100 000 | 0.5 | 6 250 | 1500 ms | 4 KiB | 256 B | 20 MB | 10 | flag-frame, record-headers, reports |
-//! | `vsat` | 2 000 000 | 0.7 | 175 000 | 700 ms | 256 KiB | 1 MiB | 500 MB | 5 | all but beacon and bulk |
+//! | `vsat` | 2 000 000 | 0.7 | 175 000 | 700 ms | 64 KiB | 1 MiB | 500 MB | 5 | all but beacon and bulk |
 //! | `starlink-maritime` | 50 000 000 | 0.6 | 3 750 000 | 60 ms | 1 MiB | 8 MiB | 5 GB | 2 | all but beacon |
 //! | `ais` | 9 600 | 0.2 | 240 | 2000 ms | 68 B | 68 B | — | 0 | beacon |
 //!
@@ -450,7 +450,8 @@ fn builtin_profiles() -> Vec<LinkProfile> {
             2_000_000,
             0.7,
             700,
-            256 * KIB,
+            // About 0.4 s of link: a cut loses little, and the HTTP overhead stays under 1 %.
+            64 * KIB,
             MIB,
             Some(500_000_000),
             5.0,
