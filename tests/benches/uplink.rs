@@ -319,6 +319,11 @@ fn dock_sync() -> Value {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
+    // `--only a,b`: only these goodput profiles, and nothing else.
+    let only: Option<Vec<String>> = std::env::args()
+        .skip_while(|a| a != "--only")
+        .nth(1)
+        .map(|v| v.split(',').map(str::to_owned).collect());
     let profiles = Profiles::builtin();
     println!(
         "# uplink benchmarks ({})",
@@ -339,6 +344,9 @@ fn main() {
         ]
     };
     for &(name, len, speedup) in cases {
+        if only.as_ref().is_some_and(|o| !o.iter().any(|n| n == name)) {
+            continue;
+        }
         let p = profiles.get(name).unwrap();
         for (label, schedule) in [
             ("no cuts", Schedule::Always),
@@ -358,6 +366,9 @@ fn main() {
         }
     }
 
+    if only.is_some() {
+        return;
+    }
     println!("\n## flag latency during a bulk upload (target ≤ 1 s, append → broker)");
     // A blob the link carries: bulk on shore Wi-Fi, a heatmap on VSAT (which holds bulk).
     let flag_cases: &[(&str, (&str, &str, usize))] = if quick {

@@ -650,6 +650,7 @@ impl Engine {
                 snapshot_len_at_receipt: None,
                 unsent_flags: BTreeMap::new(),
                 beacons_queued: HashSet::new(),
+                link_failing: false,
             };
             let result = run.main_loop(
                 &mut watcher,
@@ -706,6 +707,8 @@ struct Run<'a> {
     /// Flag records the cloud does not hold yet (for beacons when an AIS link comes up).
     unsent_flags: BTreeMap<u64, (Record, Hash)>,
     beacons_queued: HashSet<u64>,
+    /// Set by a transient failure, cleared by the next answer.
+    link_failing: bool,
 }
 
 impl Run<'_> {
@@ -989,6 +992,15 @@ impl Run<'_> {
     }
 
     fn on_done(&mut self, done: Done, events: &mut dyn FnMut(&SyncEvent)) -> Result<(), SyncError> {
+        let answered = match &done {
+            Done::Sent { result, .. } => result.is_ok(),
+            Done::Probed { result, .. } => result.is_ok(),
+        };
+        if answered && self.link_failing {
+            // The link is back: what waits for a retry goes now, not after its backoff.
+            self.link_failing = false;
+            self.planner.end_backoffs();
+        }
         match done {
             Done::Probed {
                 hash,
@@ -1133,6 +1145,7 @@ impl Run<'_> {
                         let what = describe(&work, offset, len);
                         if transient(&e) {
                             self.report.failures += 1;
+                            self.link_failing = true;
                             if let Work::Blob { hash, .. } = &work {
                                 // The cloud may have kept part of the chunk: ask before the retry.
                                 self.probes.push((*hash, Some(id), Instant::now()));

@@ -381,6 +381,14 @@ impl Planner {
         }
     }
 
+    /// The link answers again (after failures): every item held for a retry may go now, as on
+    /// a link change, without resetting the shaper. Failure counts are kept.
+    pub fn end_backoffs(&mut self) {
+        for entry in self.items.values_mut() {
+            entry.retry_at = None;
+        }
+    }
+
     /// Restores the bytes already sent over the current link on `utc_day` (after a restart).
     pub fn set_budget_used(&mut self, utc_day: u64, bytes: u64) {
         self.usage
