@@ -280,3 +280,36 @@ fn no_server_is_exit_2() {
     );
     assert_eq!(out.status.code(), Some(2), "{out:?}");
 }
+
+/// `--cloud-pubkey` pins the cloud: a receipt countersigned by another key is not stored.
+#[test]
+fn a_receipt_from_an_untrusted_cloud_key_is_not_stored() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let key = dir.join("device.key");
+    let pubkey = keygen(&key);
+    let db = dir.join("ledger");
+    append(&db, &key, "robot-pin", "note", &[], None);
+    let cloud = start_cloud(dir, &[("robot-pin", &pubkey)]);
+    let stranger = keygen(&dir.join("stranger.key"));
+
+    let p = push(&db, &cloud.url, &["--cloud-pubkey", &stranger]);
+    assert_eq!(p.code, 2, "{p:?}");
+    assert!(p.stderr.contains("not a trusted cloud key"), "{}", p.stderr);
+    assert!(receipt_in_ledger(&db, 1).is_none());
+
+    // The same push pinned to the key the cloud really uses stores the receipt.
+    let plain = push(&db, &cloud.url, &["--cloud-pubkey", &stranger]);
+    let real = plain.json["error"]["message"]
+        .as_str()
+        .and_then(|m| {
+            m.split_whitespace()
+                .map(|w| w.trim_matches(|c: char| !c.is_ascii_hexdigit()))
+                .find(|w| w.len() == 64)
+        })
+        .expect("the message names the cloud key")
+        .to_owned();
+    let p = push(&db, &cloud.url, &["--cloud-pubkey", &real]);
+    assert_eq!(p.code, 0, "{p:?}");
+    assert!(receipt_in_ledger(&db, 1).is_some());
+}

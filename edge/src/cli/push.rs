@@ -30,6 +30,10 @@ pub struct PushArgs {
     /// Bytes per blob chunk.
     #[arg(long, default_value_t = push::DEFAULT_CHUNK_BYTES as u64, value_parser = clap::value_parser!(u64).range(1..))]
     chunk_bytes: u64,
+    /// The cloud's public key (hex; repeatable): a receipt countersigned by any other key is
+    /// refused and not stored.
+    #[arg(long = "cloud-pubkey")]
+    cloud_pubkeys: Vec<String>,
     /// Print one JSON object (the summary, or the error) instead of progress lines.
     #[arg(long)]
     json: bool,
@@ -52,6 +56,7 @@ pub fn run(a: PushArgs) -> Result<ExitCode> {
     let options = PushOptions {
         batch_records: a.batch_records as usize,
         chunk_bytes: usize::try_from(a.chunk_bytes).unwrap_or(usize::MAX),
+        trusted_cloud_keys: parse_cloud_keys(&a.cloud_pubkeys)?,
     };
     let mut summary = PushSummary::default();
     let human = !a.json;
@@ -169,4 +174,15 @@ fn fail(e: &PushError, summary: &PushSummary, as_json: bool) -> Result<u8> {
         );
     }
     Ok(code)
+}
+
+/// Parses `--cloud-pubkey` values.
+pub fn parse_cloud_keys(hex_keys: &[String]) -> Result<Vec<ed25519_dalek::VerifyingKey>> {
+    hex_keys
+        .iter()
+        .map(|k| {
+            eds_shared::keys::parse_public_key(k)
+                .map_err(|e| anyhow::anyhow!("--cloud-pubkey {k:?}: {e}"))
+        })
+        .collect()
 }

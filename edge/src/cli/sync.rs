@@ -82,6 +82,10 @@ struct SyncRunArgs {
     /// The device's secret key file: signs compact flag frames sent ahead of the chain.
     #[arg(long)]
     key: Option<PathBuf>,
+    /// The cloud's public key (hex; repeatable): receipts countersigned by another key are
+    /// refused and not stored.
+    #[arg(long = "cloud-pubkey")]
+    cloud_pubkeys: Vec<String>,
     /// Keep running: follow new records and link changes until interrupted.
     #[arg(long, conflicts_with = "once")]
     watch: bool,
@@ -138,6 +142,8 @@ struct SyncFile {
     workers: Option<u32>,
     batch_records: Option<u32>,
     #[serde(default)]
+    cloud_pubkeys: Vec<String>,
+    #[serde(default)]
     profiles: std::collections::BTreeMap<String, toml::Table>,
 }
 
@@ -184,6 +190,9 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
     if let Some(k) = a.key.as_ref().or(file.key.as_ref()) {
         options.key = Some(eds_shared::keys::read_secret_key(k)?);
     }
+    let mut pinned = a.cloud_pubkeys.clone();
+    pinned.extend(file.cloud_pubkeys.iter().cloned());
+    options.trusted_cloud_keys = super::push::parse_cloud_keys(&pinned)?;
     options.watch = a.watch;
     options.workers = a.workers.or(file.workers).unwrap_or(2).clamp(2, 64) as usize;
     options.max_batch_records =

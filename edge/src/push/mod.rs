@@ -21,6 +21,8 @@
 
 pub mod client;
 
+use ed25519_dalek::VerifyingKey;
+
 use std::collections::HashSet;
 
 use eds_proto::checkpoint::Checkpoint;
@@ -46,12 +48,15 @@ const BLOB_ROUNDS: u32 = 4;
 pub const MAX_BATCH_BYTES: usize = 4 << 20;
 
 /// Settings of one push.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct PushOptions {
     /// Records per `POST .../records` (at least 1).
     pub batch_records: usize,
     /// Bytes per blob chunk (at least 1).
     pub chunk_bytes: usize,
+    /// Cloud keys a receipt must be countersigned by (empty: the key the receipt names, checked
+    /// for a valid countersignature only).
+    pub trusted_cloud_keys: Vec<VerifyingKey>,
 }
 
 impl Default for PushOptions {
@@ -59,6 +64,7 @@ impl Default for PushOptions {
         PushOptions {
             batch_records: DEFAULT_BATCH_RECORDS,
             chunk_bytes: DEFAULT_CHUNK_BYTES,
+            trusted_cloud_keys: Vec::new(),
         }
     }
 }
@@ -358,7 +364,7 @@ pub fn push(
     }
 
     // 4. Checkpoint → receipt.
-    let r = obtain_receipt(ledger, client, device)?;
+    let r = obtain_receipt(ledger, client, device, &options.trusted_cloud_keys)?;
     summary.receipt = Some(r.clone());
     progress(&Progress::Receipt(r));
     Ok(())
@@ -372,6 +378,7 @@ pub fn obtain_receipt(
     ledger: &Ledger,
     client: &Client,
     device: &str,
+    trusted_cloud_keys: &[VerifyingKey],
 ) -> Result<ReceiptSummary, PushError> {
     let signed = ledger
         .checkpoint()?
@@ -390,7 +397,13 @@ pub fn obtain_receipt(
     let receipt = client
         .post_checkpoint(device, &signed)
         .map_err(at("submitting the checkpoint"))?;
-    check_receipt(&receipt, &cp, &origin, &device_verifiers)?;
+    check_receipt(
+        &receipt,
+        &cp,
+        &origin,
+        &device_verifiers,
+        trusted_cloud_keys,
+    )?;
     ledger
         .receipts()
         .insert(cp.size().to_be_bytes(), receipt.checkpoint.as_bytes())
@@ -544,10 +557,17 @@ fn check_receipt(
     cp: &Checkpoint,
     origin: &str,
     device_verifiers: &[NoteVerifier],
+    pinned: &[VerifyingKey],
 ) -> Result<(), PushError> {
     let bad = |why: String| PushError::Cloud(format!("the cloud's receipt is not valid: {why}"));
     let cloud_key = parse_public_key(&receipt.cloud_public_key)
         .map_err(|e| bad(format!("cloud_public_key: {e}")))?;
+    if !pinned.is_empty() && !pinned.contains(&cloud_key) {
+        return Err(PushError::Cloud(format!(
+            "the receipt is countersigned by cloud key {}, which is not a trusted cloud key (--cloud-pubkey); not stored",
+            receipt.cloud_public_key
+        )));
+    }
     let mut verifiers = device_verifiers.to_vec();
     verifiers.push(
         NoteVerifier::new(receipt.cloud_name.clone(), cloud_key)

@@ -115,6 +115,8 @@ pub struct SyncOptions {
     pub stop: Option<Arc<AtomicBool>>,
     /// Without `watch`: give up when the link has been down (or nothing could be sent) this long.
     pub give_up_after: Duration,
+    /// Cloud keys a receipt must be countersigned by (empty: any valid countersignature).
+    pub trusted_cloud_keys: Vec<ed25519_dalek::VerifyingKey>,
 }
 
 impl SyncOptions {
@@ -139,6 +141,7 @@ impl SyncOptions {
             },
             stop: None,
             give_up_after: Duration::from_secs(600),
+            trusted_cloud_keys: Vec::new(),
         }
     }
 }
@@ -1349,7 +1352,12 @@ impl Run<'_> {
                         } else {
                             let device = self.device.clone();
                             let r = self.engine.access.with(|l| {
-                                Ok(push::obtain_receipt(l, &self.engine.client, &device)?)
+                                Ok(push::obtain_receipt(
+                                    l,
+                                    &self.engine.client,
+                                    &device,
+                                    &self.engine.options.trusted_cloud_keys,
+                                )?)
                             });
                             match r {
                                 Ok(r) => {
