@@ -206,13 +206,15 @@ pub fn open(path: impl AsRef<Path>) -> Result<ScanReader, ScanError> {
                 "ply" => Format::Ply,
                 "pcd" => Format::Pcd,
                 "xyz" | "txt" | "csv" | "pts" | "asc" => Format::Xyz,
-                _ => return Err(ScanError::unsupported(
-                    &name,
-                    Position::Unknown,
-                    format!(
+                _ => {
+                    return Err(ScanError::unsupported(
+                        &name,
+                        Position::Unknown,
+                        format!(
                         "unknown point cloud format (extension {ext:?}; expected ply, pcd or xyz)"
                     ),
-                )),
+                    ))
+                }
             }
         }
     };

@@ -62,6 +62,14 @@ impl PcdDecoder {
             let n = match read_line(&mut r, &mut raw, &mut text)
                 .map_err(|e| ScanError::io(name, at, e))?
             {
+                // A header line always ends with a newline; without one the file is cut.
+                Line::Text(_) if raw.last() != Some(&b'\n') => {
+                    return Err(ScanError::truncated(
+                        name,
+                        at,
+                        "file ends inside the PCD header (expected a DATA line)",
+                    ))
+                }
                 Line::Text(n) => n,
                 Line::End => {
                     return Err(ScanError::truncated(
@@ -449,10 +457,13 @@ impl PcdDecoder {
         if let Some(i) = self.packed_rgb {
             let f = &self.fields[i];
             let v = self.vals[f.column];
-            self.rgb_bits = if f.ty.is_float() {
-                (v as f32).to_bits()
-            } else {
-                v as u32
+            let tok = self.text.split_whitespace().nth(f.column).unwrap_or("");
+            // PCL writes a float `rgb` in ASCII as the integer of its bits; other writers
+            // write the float itself.
+            let as_bits = tok.bytes().all(|b| b.is_ascii_digit());
+            self.rgb_bits = match (f.ty.is_float() && !as_bits, tok.parse::<u32>()) {
+                (false, Ok(bits)) => bits,
+                _ => (v as f32).to_bits(),
             };
         }
         Ok(())

@@ -77,6 +77,14 @@ impl PlyDecoder {
             let n = match read_line(&mut r, &mut raw, &mut text)
                 .map_err(|e| ScanError::io(name, at, e))?
             {
+                // A header line always ends with a newline; without one the file is cut.
+                Line::Text(_) if raw.last() != Some(&b'\n') => {
+                    return Err(ScanError::truncated(
+                        name,
+                        at,
+                        "file ends inside the PLY header (expected end_header)",
+                    ))
+                }
                 Line::Text(n) => n,
                 Line::End => {
                     return Err(ScanError::truncated(
