@@ -722,5 +722,20 @@ fn real_point_clouds_parse_with_plausible_counts_and_boxes() {
         if has_normals {
             assert_eq!(normals, s.points, "{file}");
         }
+        // Boxes of the two uncompressed files, decoded independently (Python `struct`).
+        let independent: Option<([f64; 3], [f64; 3])> = match file {
+            "frag_115.ply" => Some((
+                [0.83984375, 0.91796875, 0.56640625],
+                [2.5723934173583984, 2.8135478496551514, 1.608872413635254],
+            )),
+            "fragment.pcd" => Some((
+                [1.1519887447357178, 0.815272867679596, 0.7264090776443481],
+                [3.51953125, 2.76171875, 1.5304280519485474],
+            )),
+            _ => None,
+        };
+        if let Some((min, max)) = independent {
+            assert_eq!((b.min, b.max), (min, max), "{file}");
+        }
     }
 }
