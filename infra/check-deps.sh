@@ -2,7 +2,7 @@
 # Architecture invariants that cargo can prove (see docs/ARCHITECTURE.md):
 # - proto does no I/O: no async runtime, database, HTTP or crypto crate in its dependency tree;
 # - the regulator's verifier (eds-shared, home of eds-verify) depends on no other workspace crate
-#   than eds-proto.
+#   than eds-proto;
 set -euo pipefail
 cd "$(dirname "$0")/.."
 fail=0
@@ -18,5 +18,13 @@ for banned in eds-edge eds-cloud sled tokio; do
     echo "invariant broken: eds-shared (eds-verify) depends on $banned"; fail=1
   fi
 done
-[ "$fail" = 0 ] && echo "proto and shared dependency invariants hold"
+# - the inspection engine (eds-inspect) is pure computation: no runtime, database, network or
+#   ledger crate.
+inspect_tree=$(cargo tree --locked -p eds-inspect -e normal --prefix none)
+for banned in tokio sled hyper axum reqwest ureq rumqttc aws- eds-edge eds-cloud; do
+  if grep -q "^$banned" <<<"$inspect_tree"; then
+    echo "invariant broken: eds-inspect depends on $banned"; fail=1
+  fi
+done
+[ "$fail" = 0 ] && echo "proto, shared and inspect dependency invariants hold"
 exit "$fail"
