@@ -375,52 +375,55 @@ async fn put_chunk(
 ) -> ApiResult<Response> {
     let hash = parse_hash(&hash)?;
     let limit = s.limits.max_chunk_bytes;
-    // The body is read by a task of its own: when a radio link drops in the middle of a chunk,
-    // the bytes that did arrive are kept as a (shorter) chunk, so the client's retry, after it
-    // asked `GET /v1/blobs/{hash}`, sends only the rest. They are checked with the whole blob.
-    let task = tokio::spawn(async move {
-        use futures::StreamExt;
-        let mut stream = body.into_data_stream();
-        let mut buf: Vec<u8> = Vec::new();
-        while let Some(frame) = stream.next().await {
-            match frame {
-                Ok(b) if buf.len() + b.len() > limit => {
-                    return Err(GateError::Blob {
-                        code: "body_too_large",
-                        message: format!("the chunk is above this server's limit of {limit} bytes"),
-                    })
-                }
-                Ok(b) => buf.extend_from_slice(&b),
-                Err(e) => {
-                    let got = buf.len();
-                    if got >= MIN_SALVAGE_BYTES {
-                        match s.gate.put_chunk(&hash, offset, Bytes::from(buf)).await {
-                            Ok(_) => s
-                                .gate
-                                .metrics
-                                .add("eds_blob_chunk_salvaged_bytes_total", got as u64),
-                            Err(e) => tracing::debug!(error = %e, "a cut chunk could not be kept"),
-                        }
+    // Detached, so that the body is read to its end (or its cut) whatever the client does.
+    let status = detached(&s, move |g| async move {
+        receive_chunk(&g, &hash, offset, body, limit).await
+    })
+    .await?;
+    Ok(Json(status).into_response())
+}
+
+/// Reads a chunk body of at most `limit` bytes and stores it. When a radio link drops in the
+/// middle of a chunk, the bytes that did arrive are kept as a (shorter) chunk, so the client's
+/// retry, after it asked `GET /v1/blobs/{hash}`, sends only the rest; they are checked with the
+/// whole blob like any chunk.
+async fn receive_chunk(
+    g: &Gate,
+    hash: &eds_proto::record::Hash,
+    offset: u64,
+    body: axum::body::Body,
+    limit: usize,
+) -> Result<crate::blobs::BlobStatus, GateError> {
+    use futures::StreamExt;
+    let mut stream = body.into_data_stream();
+    let mut buf: Vec<u8> = Vec::new();
+    while let Some(frame) = stream.next().await {
+        match frame {
+            Ok(b) if buf.len() + b.len() > limit => {
+                return Err(GateError::Blob {
+                    code: "body_too_large",
+                    message: format!("the chunk is above this server's limit of {limit} bytes"),
+                })
+            }
+            Ok(b) => buf.extend_from_slice(&b),
+            Err(e) => {
+                let got = buf.len();
+                if got >= MIN_SALVAGE_BYTES {
+                    match g.put_chunk(hash, offset, Bytes::from(buf)).await {
+                        Ok(_) => g
+                            .metrics
+                            .add("eds_blob_chunk_salvaged_bytes_total", got as u64),
+                        Err(e) => tracing::debug!(error = %e, "a cut chunk could not be kept"),
                     }
-                    return Err(GateError::Blob {
-                        code: "chunk_cut",
-                        message: format!("the chunk body ended early after {got} bytes: {e}"),
-                    });
                 }
+                return Err(GateError::Blob {
+                    code: "chunk_cut",
+                    message: format!("the chunk body ended early after {got} bytes: {e}"),
+                });
             }
         }
-        s.gate.put_chunk(&hash, offset, Bytes::from(buf)).await
-    });
-    let status = match task.await {
-        Ok(r) => r?,
-        Err(e) => {
-            return Err(GateError::Store(crate::store::StoreError::Backend(format!(
-                "request task failed: {e}"
-            )))
-            .into())
-        }
-    };
-    Ok(Json(status).into_response())
+    }
+    g.put_chunk(hash, offset, Bytes::from(buf)).await
 }
 
 async fn blob_content(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {

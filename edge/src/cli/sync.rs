@@ -163,16 +163,17 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
         .url
         .or(file.url)
         .context("--url (or `url` in --config) is required")?;
-    let link = match (a.link, a.link_file, a.link_url) {
+    // A link given on the command line replaces the config's, whichever form each uses.
+    let cli_link = (a.link, a.link_file, a.link_url);
+    let link = match if cli_link == (None, None, None) {
+        (file.link, file.link_file, file.link_url)
+    } else {
+        cli_link
+    } {
         (Some(n), _, _) => LinkSource::Fixed(n),
         (_, Some(f), _) => LinkSource::File(f),
         (_, _, Some(u)) => LinkSource::Endpoint(u),
-        _ => match (file.link, file.link_file, file.link_url) {
-            (Some(n), _, _) => LinkSource::Fixed(n),
-            (_, Some(f), _) => LinkSource::File(f),
-            (_, _, Some(u)) => LinkSource::Endpoint(u),
-            _ => LinkSource::Fixed("ethernet".into()),
-        },
+        _ => LinkSource::Fixed("ethernet".into()),
     };
     let mut options = SyncOptions::new(url, link);
     options.profiles = load_profiles(a.profiles.as_ref())?;

@@ -215,6 +215,27 @@ fn at(stage: &'static str) -> impl Fn(ClientError) -> PushError {
     move |source| PushError::Client { stage, source }
 }
 
+/// The cloud's answer to the batch of records `first..` whose hashes (hex) are `hashes` must
+/// name exactly those records, in order.
+pub fn check_batch_answer(
+    first: u64,
+    hashes: &[String],
+    outcome: &client::BatchOutcome,
+) -> Result<(), String> {
+    let ours = hashes
+        .iter()
+        .enumerate()
+        .map(|(i, h)| (first + i as u64, h));
+    let theirs = outcome.results.iter().map(|r| (r.sequence, &r.record_hash));
+    if outcome.results.len() != hashes.len() || !ours.eq(theirs) {
+        return Err(format!(
+            "the answer to the batch of records {first}..{} names other records",
+            first + hashes.len() as u64
+        ));
+    }
+    Ok(())
+}
+
 /// The largest tree size with a stored receipt (0 when none), at most `len`.
 pub fn last_receipt_size(ledger: &Ledger, len: u64) -> Result<u64, PushError> {
     let storage = |e: sled::Error| PushError::Local(format!("reading the receipts tree: {e}"));
@@ -315,14 +336,7 @@ pub fn push(
         let outcome = client
             .submit_records(device, &body)
             .map_err(at("sending records"))?;
-        let ours = hashes.iter().enumerate().map(|(i, h)| (seq + i as u64, h));
-        let theirs = outcome.results.iter().map(|r| (r.sequence, &r.record_hash));
-        if outcome.results.len() != hashes.len() || !ours.eq(theirs) {
-            return Err(PushError::Cloud(format!(
-                "the answer to the batch of records {seq}..{} names other records",
-                seq + hashes.len() as u64
-            )));
-        }
+        check_batch_answer(seq, &hashes, &outcome).map_err(PushError::Cloud)?;
         let n = hashes.len() as u64;
         summary.batches += 1;
         summary.records_sent += n;

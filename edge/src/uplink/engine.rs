@@ -51,7 +51,7 @@ use super::retry::RetryPolicy;
 use super::status::{now_ms, utc_day, ClassProgress, SyncState};
 use crate::ledger::{Ledger, LedgerError};
 use crate::push::client::{
-    BlobStatus, Client, ClientError, ClientOptions, RetryPolicy as HttpRetry,
+    BatchOutcome, BlobStatus, Client, ClientError, ClientOptions, RetryPolicy as HttpRetry,
 };
 use crate::push::{self, PushError, ReceiptSummary};
 
@@ -398,7 +398,7 @@ enum Done {
 enum Answer {
     Frame(String),
     Beacon,
-    Records,
+    Records(BatchOutcome),
     Chunk(BlobStatus),
 }
 
@@ -475,9 +475,9 @@ fn run_job(client: &Client, device: &str, job: Job) -> Done {
                     .post_flag_frame(device, &bytes)
                     .map(|a| Answer::Frame(a.status)),
                 Work::Beacon { bytes, .. } => client.post_beacons(&bytes).map(|_| Answer::Beacon),
-                Work::Records { stream, .. } => client
-                    .submit_records(device, &stream)
-                    .map(|_| Answer::Records),
+                Work::Records { stream, .. } => {
+                    client.submit_records(device, &stream).map(Answer::Records)
+                }
                 Work::Blob { hash, path, .. } => match read_range(&path, offset, len) {
                     Ok(chunk) => client.put_chunk(&hash, offset, &chunk).map(Answer::Chunk),
                     Err(e) => Err(ClientError::Protocol {
@@ -1105,7 +1105,9 @@ impl Run<'_> {
                                 });
                             }
                             (Work::Beacon { seq, .. }, _) => self.state.beacons_sent.push(*seq),
-                            (Work::Records { first, hashes, .. }, _) => {
+                            (Work::Records { first, hashes, .. }, Answer::Records(outcome)) => {
+                                push::check_batch_answer(*first, hashes, &outcome)
+                                    .map_err(SyncError::Local)?;
                                 let end = first + hashes.len() as u64;
                                 self.cloud_next = self.cloud_next.max(end);
                                 self.report.cloud_records = self.cloud_next;
@@ -1322,7 +1324,7 @@ impl Run<'_> {
                     if class.is_alert() {
                         self.alerts_in_flight += 1;
                     }
-                    let today = utc_day(now_ms());
+                    let today = utc_day(now.wall.0);
                     self.state.count_sent(&link.name, &today, len);
                     self.counters(class).bytes_sent += len;
                     job_tx

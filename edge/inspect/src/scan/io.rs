@@ -162,3 +162,22 @@ pub(crate) fn read_line(
         Err(_) => Ok(Line::Bad("line is not valid UTF-8 text")),
     }
 }
+
+/// Reads one header line (of a PLY or PCD file) into `text`, returning its length in bytes with
+/// the line ending. A header line always ends with a newline: an input that ends before one is
+/// cut, reported as `truncated` with `cut` (what the header still lacked) at line `at`.
+pub(crate) fn read_header_line(
+    r: &mut dyn BufRead,
+    raw: &mut Vec<u8>,
+    text: &mut String,
+    name: &str,
+    at: super::Position,
+    cut: &str,
+) -> Result<usize, super::ScanError> {
+    use super::ScanError;
+    match read_line(r, raw, text).map_err(|e| ScanError::io(name, at, e))? {
+        Line::Text(n) if raw.last() == Some(&b'\n') => Ok(n),
+        Line::Text(_) | Line::End => Err(ScanError::truncated(name, at, cut)),
+        Line::Bad(why) => Err(ScanError::malformed(name, at, why)),
+    }
+}

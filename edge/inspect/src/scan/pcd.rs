@@ -8,7 +8,7 @@
 //! all points' second field, and so on. `rgb` / `rgba` is a packed `0x00RRGGBB` in 4 bytes
 //! (stored as `F` or `U`).
 
-use super::io::{fill, read_line, Line, ScalarType};
+use super::io::{fill, read_header_line, read_line, Line, ScalarType};
 use super::{
     lzf, Decoder, Encoding, Format, Input, Layout, Point, Position, ScanError, ScanHeader,
 };
@@ -59,27 +59,14 @@ impl PcdDecoder {
         let mut keys: Vec<(String, Vec<String>, u64)> = Vec::new();
         let data = loop {
             let at = Position::Line(line + 1);
-            let n = match read_line(&mut r, &mut raw, &mut text)
-                .map_err(|e| ScanError::io(name, at, e))?
-            {
-                // A header line always ends with a newline; without one the file is cut.
-                Line::Text(_) if raw.last() != Some(&b'\n') => {
-                    return Err(ScanError::truncated(
-                        name,
-                        at,
-                        "file ends inside the PCD header (expected a DATA line)",
-                    ))
-                }
-                Line::Text(n) => n,
-                Line::End => {
-                    return Err(ScanError::truncated(
-                        name,
-                        at,
-                        "file ends inside the PCD header (expected a DATA line)",
-                    ))
-                }
-                Line::Bad(why) => return Err(ScanError::malformed(name, at, why)),
-            };
+            let n = read_header_line(
+                &mut r,
+                &mut raw,
+                &mut text,
+                name,
+                at,
+                "file ends inside the PCD header (expected a DATA line)",
+            )?;
             offset += n as u64;
             line += 1;
             let t = text.trim();

@@ -6,7 +6,7 @@
 //! other than x/y/z, normals, intensity and colour are skipped. An ASCII body is read one
 //! record per line.
 
-use super::io::{fill, read_line, Line, ScalarType};
+use super::io::{fill, read_header_line, read_line, Line, ScalarType};
 use super::{Decoder, Encoding, Format, Input, Layout, Point, Position, ScanError, ScanHeader};
 use std::io::{self, Read};
 
@@ -74,27 +74,14 @@ impl PlyDecoder {
         let mut elements: Vec<Element> = Vec::new();
         loop {
             let at = Position::Line(line + 1);
-            let n = match read_line(&mut r, &mut raw, &mut text)
-                .map_err(|e| ScanError::io(name, at, e))?
-            {
-                // A header line always ends with a newline; without one the file is cut.
-                Line::Text(_) if raw.last() != Some(&b'\n') => {
-                    return Err(ScanError::truncated(
-                        name,
-                        at,
-                        "file ends inside the PLY header (expected end_header)",
-                    ))
-                }
-                Line::Text(n) => n,
-                Line::End => {
-                    return Err(ScanError::truncated(
-                        name,
-                        at,
-                        "file ends inside the PLY header (expected end_header)",
-                    ))
-                }
-                Line::Bad(why) => return Err(ScanError::malformed(name, at, why)),
-            };
+            let n = read_header_line(
+                &mut r,
+                &mut raw,
+                &mut text,
+                name,
+                at,
+                "file ends inside the PLY header (expected end_header)",
+            )?;
             offset += n as u64;
             line += 1;
             let words: Vec<&str> = text.split_whitespace().collect();
