@@ -20,11 +20,13 @@ mod io;
 mod lzf;
 mod pcd;
 mod ply;
+mod write;
 mod xyz;
 
 pub use error::{Position, ScanError};
 pub use io::ScalarType;
 pub use lzf::{decompress as lzf_decompress, LzfError};
+pub use write::write_ply;
 
 use std::fmt;
 use std::fs::File;
