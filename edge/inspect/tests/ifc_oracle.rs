@@ -1,0 +1,213 @@
+//! The IFC loader against IfcOpenShell (`tools/ifc_oracle.py`, PyPI `ifcopenshell` 0.9) on
+//! every `.ifc` under `$EDS_SHARED_DATA/ifc`: same element set, bounding-box corners within
+//! 1 mm, surface area within 1 % (or 0.005 m² for small elements). Differences that come from
+//! the two kernels meshing the same solid differently are listed by name below, with why.
+
+use eds_inspect::ifc;
+use eds_inspect::model::Element;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const BBOX_TOL_M: f64 = 0.001;
+const AREA_REL_TOL: f64 = 0.01;
+const AREA_ABS_TOL_M2: f64 = 0.005;
+
+/// (file, GlobalId, what may differ, why). Each one is checked to still differ, so a stale
+/// entry fails the test too.
+const EXCEPTIONS: &[(&str, &str, Check, &str)] = &[];
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[allow(dead_code)]
+enum Check {
+    /// Surface area differs more than the tolerance; the box agrees.
+    Area,
+    /// The box differs more than the tolerance (and so may the area).
+    BoxAndArea,
+}
+
+fn shared_data() -> PathBuf {
+    match std::env::var_os("EDS_SHARED_DATA") {
+        Some(d) => PathBuf::from(d),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    }
+}
+
+fn ifc_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .collect();
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            ifc_files(&p, out);
+        } else if p.extension().is_some_and(|x| x.eq_ignore_ascii_case("ifc")) {
+            out.push(p);
+        }
+    }
+}
+
+fn oracle(file: &Path) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/ifc_oracle.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(file)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!("cannot run python3 ({e}); the oracle needs Python 3 and `pip install ifcopenshell`")
+        });
+    assert!(
+        out.status.success(),
+        "{} failed on {} (is it installed? `pip install ifcopenshell`): {}",
+        script.display(),
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("oracle output is JSON")
+}
+
+fn v3(v: &Value) -> [f64; 3] {
+    let a = v.as_array().expect("array");
+    [0, 1, 2].map(|i| a[i].as_f64().expect("number"))
+}
+
+/// Worst bbox-corner difference and relative / absolute area difference of one element.
+fn compare(e: &Element, o: &Value) -> (f64, f64, f64) {
+    let b = e.bbox();
+    let (omin, omax) = (v3(&o["bbox_min"]), v3(&o["bbox_max"]));
+    let bbox_err = (0..3)
+        .map(|k| (b.min[k] - omin[k]).abs().max((b.max[k] - omax[k]).abs()))
+        .fold(0.0, f64::max);
+    let oa = o["area_m2"].as_f64().unwrap();
+    let da = (e.area() - oa).abs();
+    (bbox_err, da / oa.max(1e-12), da)
+}
+
+#[test]
+fn loader_matches_ifcopenshell_on_every_shared_file() {
+    let mut files = Vec::new();
+    ifc_files(&shared_data().join("ifc"), &mut files);
+    assert!(
+        files.len() >= 16,
+        "expected the shared IFC files, found {files:?}"
+    );
+    let mut failures = Vec::new();
+    let mut used_exceptions = Vec::new();
+    println!(
+        "{:<34} {:>5} {:>5} {:>7} {:>13} {:>11} {:>9}",
+        "file", "rust", "ios", "matched", "worst bbox mm", "worst area %", "load ms"
+    );
+    for file in &files {
+        let fname = file.file_name().unwrap().to_string_lossy().to_string();
+        let t = std::time::Instant::now();
+        let (model, report) = ifc::load_with_report(file).unwrap_or_else(|e| panic!("{e}"));
+        let load_ms = t.elapsed().as_secs_f64() * 1e3;
+        let o = oracle(file);
+        let theirs: BTreeMap<String, &Value> = o["elements"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| (e["global_id"].as_str().unwrap().to_string(), e))
+            .collect();
+        let ours: BTreeMap<&str, &Element> = model
+            .elements
+            .iter()
+            .map(|e| (e.global_id.as_str(), e))
+            .collect();
+        for id in theirs.keys() {
+            if !ours.contains_key(id.as_str()) {
+                let why = report
+                    .skipped
+                    .iter()
+                    .find(|s| s.global_id == *id)
+                    .map_or("not loaded".to_string(), |s| s.reason.clone());
+                failures.push(format!(
+                    "{fname}: {id} ({}) only in IfcOpenShell: {why}",
+                    theirs[id]["class"]
+                ));
+            }
+        }
+        let (mut matched, mut worst_bbox, mut worst_area) = (0, 0.0f64, 0.0f64);
+        for (id, e) in &ours {
+            let Some(o) = theirs.get(*id) else {
+                failures.push(format!(
+                    "{fname}: {id} ({}) only in the Rust loader",
+                    e.class
+                ));
+                continue;
+            };
+            if o["class"].as_str() != Some(e.class.as_str()) {
+                failures.push(format!(
+                    "{fname}: {id}: class {} vs {}",
+                    e.class, o["class"]
+                ));
+            }
+            matched += 1;
+            let (bbox_err, area_rel, area_abs) = compare(e, o);
+            let box_bad = bbox_err > BBOX_TOL_M;
+            let area_bad = area_rel > AREA_REL_TOL && area_abs > AREA_ABS_TOL_M2;
+            let exception = EXCEPTIONS
+                .iter()
+                .find(|(f, g, _, _)| *f == fname && g == id);
+            match exception {
+                Some((_, _, check, why)) => {
+                    used_exceptions.push((fname.clone(), id.to_string()));
+                    let still = match check {
+                        Check::Area => area_bad && !box_bad,
+                        Check::BoxAndArea => box_bad,
+                    };
+                    if !still {
+                        failures.push(format!(
+                            "{fname}: {id}: listed exception ({why}) no longer differs"
+                        ));
+                    }
+                    println!(
+                        "  exception {fname} {id} {}: bbox {:.2} mm, area {:.2} % — {why}",
+                        e.class,
+                        bbox_err * 1e3,
+                        area_rel * 100.0
+                    );
+                    continue;
+                }
+                None => {
+                    worst_bbox = worst_bbox.max(bbox_err);
+                    worst_area = worst_area.max(area_rel);
+                }
+            }
+            if box_bad || area_bad {
+                failures.push(format!(
+                    "{fname}: {id} {} '{}': bbox error {:.3} mm, area {:.4} m² vs {:.4} m² ({:.2} %)",
+                    e.class,
+                    e.name,
+                    bbox_err * 1e3,
+                    e.area(),
+                    o["area_m2"].as_f64().unwrap(),
+                    area_rel * 100.0
+                ));
+            }
+        }
+        println!(
+            "{:<34} {:>5} {:>5} {:>7} {:>13.4} {:>11.4} {:>9.1}",
+            fname,
+            model.elements.len(),
+            theirs.len(),
+            matched,
+            worst_bbox * 1e3,
+            worst_area * 100.0,
+            load_ms
+        );
+    }
+    for (f, g, _, _) in EXCEPTIONS {
+        if !used_exceptions.iter().any(|(uf, ug)| uf == f && ug == g) {
+            failures.push(format!("exception {f} {g} matched no element"));
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} disagreements:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+}
