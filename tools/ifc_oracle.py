@@ -6,7 +6,7 @@ Usage: python3 tools/ifc_oracle.py FILE.ifc
 Prints one JSON document on stdout:
   {"file": ..., "schema": ..., "ifcopenshell": VERSION,
    "elements": [{"express_id", "global_id", "class", "name", "triangles",
-                 "area_m2", "bbox_min", "bbox_max"}, ...]}
+                 "area_m2", "bbox_min", "bbox_max", "closed"}, ...]}
 in metres, world coordinates, openings subtracted. The element set follows the same rule as
 the Rust loader: every IfcElement with a Representation whose shape IfcOpenShell can build,
 minus openings (IfcFeatureElementSubtraction) and IfcVirtualElement; so no site, building,
@@ -42,6 +42,20 @@ def physical(product):
     return not any(product.is_a(c) for c in EXCLUDED)
 
 
+def closed(verts, faces, tol=1e-5):
+    """True when, after welding vertices on a `tol` metre grid, every directed edge is
+    matched by as many running the other way (watertight and consistently wound)."""
+    _, inv = np.unique(np.round(verts / tol), axis=0, return_inverse=True)
+    t = inv.reshape(-1)[faces]
+    edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    fwd = edges[edges[:, 0] < edges[:, 1]]
+    bwd = edges[edges[:, 0] > edges[:, 1]][:, ::-1]
+    a, ca = np.unique(fwd, axis=0, return_counts=True)
+    b, cb = np.unique(bwd, axis=0, return_counts=True)
+    return len(a) == len(b) and bool(np.all(a == b)) and bool(np.all(ca == cb))
+
+
 def shape_stats(shape):
     verts = np.asarray(shape.geometry.verts, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(shape.geometry.faces, dtype=np.int64).reshape(-1, 3)
@@ -51,6 +65,7 @@ def shape_stats(shape):
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
     used = verts[np.unique(faces)]
     return {
+        "closed": closed(verts, faces),
         "triangles": int(len(faces)),
         "area_m2": float(area),
         "bbox_min": [float(v) for v in used.min(axis=0)],

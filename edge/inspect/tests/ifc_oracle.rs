@@ -18,6 +18,64 @@ const AREA_ABS_TOL_M2: f64 = 0.005;
 /// entry fails the test too.
 const EXCEPTIONS: &[(&str, &str, Check, &str)] = &[];
 
+/// (file, GlobalId, why): closed in IfcOpenShell's mesh but not edge-matched here. Measured
+/// with `tests/ifc_oracle.rs` and the volumes of both meshes (see docs/ifc.md).
+const OPEN_EXCEPTIONS: &[(&str, &str, &str)] = &[
+    (
+        "AC20-FZK-Haus.ifc",
+        "0o5vgCKyTBzO5$QJcI2YDP",
+        T_JUNCTION_CAPS,
+    ),
+    (
+        "AC20-FZK-Haus.ifc",
+        "09axaKU7X1_O8n6dmmiZ1E",
+        T_JUNCTION_CAPS,
+    ),
+    (
+        "IfcIShapeProfileDef.ifc",
+        "1MUiX0$sbEwxx8E0uTLtPY",
+        T_JUNCTION_FILLET,
+    ),
+    (
+        "nested_mapped_item.ifc",
+        "2Kkkz43YFqUW00000007y8",
+        T_JUNCTION_WINDOW,
+    ),
+    (
+        "nested_mapped_item.ifc",
+        "2Kkkz43YFqUW00000007yA",
+        T_JUNCTION_WINDOW,
+    ),
+    (
+        "nested_mapped_item.ifc",
+        "2Kkkz43YFqUW00000007yC",
+        T_JUNCTION_WINDOW,
+    ),
+    ("duplex.ifc", "2OBrcmyk58NupXoVOHUvq$", SINK_HOLE),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy3G", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy3H", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy4F", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy4m", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy6k", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy6l", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vy_8", HOLED_SURFACE_MODEL),
+    ("duplex.ifc", "0wkEuT1wr1kOyafLY4vyu$", HOLED_SURFACE_MODEL),
+];
+
+const T_JUNCTION_CAPS: &str = "12 IfcFacetedBrep tubes with 108-gon caps: ifc-lite triangulates \
+    each cap on fewer rim points than the side quads use, leaving T-junctions (1296 unmatched \
+    edges); same surface (volume 0.013354 m³ in both kernels)";
+const T_JUNCTION_FILLET: &str = "filleted I-profile extrusion: the fillet arcs are sampled \
+    differently on the caps and the sides (8 unmatched edges); volume agrees (9.07e-6 m³)";
+const T_JUNCTION_WINDOW: &str = "mapped window brep: 6 unmatched edges where ifc-lite's \
+    triangulation skips a collinear rim vertex; volume agrees to 1e-6 m³";
+const SINK_HOLE: &str = "counter top brep with a sink hole: 3 unmatched edges on the hole \
+    rim; volume agrees (0.07434 m³ both)";
+const HOLED_SURFACE_MODEL: &str = "IfcFaceBasedSurfaceModel with 6 faces that have inner \
+    bounds: ifc-lite's mesh leaves 84 unmatched edges and encloses a different volume \
+    (0.233 vs 0.153 m³) though box and area agree; inside/outside signs near those faces are \
+    not reliable for this cabinet type";
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[allow(dead_code)]
 enum Check {
@@ -95,6 +153,7 @@ fn loader_matches_ifcopenshell_on_every_shared_file() {
     );
     let mut failures = Vec::new();
     let mut used_exceptions = Vec::new();
+    let mut used_open_exceptions = Vec::new();
     println!(
         "{:<34} {:>5} {:>5} {:>7} {:>13} {:>11} {:>9}",
         "file", "rust", "ios", "matched", "worst bbox mm", "worst area %", "load ms"
@@ -176,6 +235,25 @@ fn loader_matches_ifcopenshell_on_every_shared_file() {
                     worst_area = worst_area.max(area_rel);
                 }
             }
+            let ours_closed = ifc::is_closed(&e.mesh);
+            if o["closed"].as_bool() == Some(true) && !ours_closed {
+                match OPEN_EXCEPTIONS
+                    .iter()
+                    .find(|(f, g, _)| *f == fname && g == id)
+                {
+                    Some((_, _, why)) => {
+                        used_open_exceptions.push((fname.clone(), id.to_string()));
+                        println!("  open exception {fname} {id} {}: {why}", e.class);
+                    }
+                    None => failures.push(format!(
+                        "{fname}: {id} {} '{}' (#{}): closed in IfcOpenShell, open here",
+                        e.class, e.name, e.express_id
+                    )),
+                }
+            }
+            if ours_closed && ifc::signed_volume(&e.mesh) <= 0.0 {
+                failures.push(format!("{fname}: {id}: closed but wound inward"));
+            }
             if box_bad || area_bad {
                 failures.push(format!(
                     "{fname}: {id} {} '{}': bbox error {:.3} mm, area {:.4} m² vs {:.4} m² ({:.2} %)",
@@ -202,6 +280,14 @@ fn loader_matches_ifcopenshell_on_every_shared_file() {
     for (f, g, _, _) in EXCEPTIONS {
         if !used_exceptions.iter().any(|(uf, ug)| uf == f && ug == g) {
             failures.push(format!("exception {f} {g} matched no element"));
+        }
+    }
+    for (f, g, _) in OPEN_EXCEPTIONS {
+        if !used_open_exceptions
+            .iter()
+            .any(|(uf, ug)| uf == f && ug == g)
+        {
+            failures.push(format!("open exception {f} {g} is closed now (or gone)"));
         }
     }
     assert!(

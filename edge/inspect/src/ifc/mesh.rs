@@ -1,10 +1,50 @@
 //! ifc-lite meshes → [`TriMesh`]: local-frame `f32` positions plus the `f64` mesh origin are
-//! added in `f64`, coincident vertices are welded (exact equality), degenerate triangles are
-//! dropped, and each closed shell is checked to wind outward (positive signed volume) and
+//! added in `f64`, vertices closer than [`WELD_TOL_M`] are welded (the kernel's `f32` output
+//! puts one corner at positions a few ulps apart on different faces), degenerate triangles
+//! are dropped, and each closed shell is checked to wind outward (positive signed volume) and
 //! flipped if it does not, unless it sits inside another shell (a cavity winds inward).
 
 use crate::geom::{cross, dot, norm, sub, Aabb, TriMesh, V3};
 use std::collections::HashMap;
+
+/// Vertices closer than this are one vertex, metres (10 µm: far above `f32` noise on
+/// building-sized elements, far below any modelled feature or the 0.5 mm accuracy target).
+pub const WELD_TOL_M: f64 = 1e-5;
+
+/// Merges vertices within [`WELD_TOL_M`] of one already seen (the first one's position is kept).
+#[derive(Default)]
+struct Welder {
+    vertices: Vec<V3>,
+    cells: HashMap<[i64; 3], Vec<u32>>,
+}
+
+impl Welder {
+    fn cell(v: V3) -> [i64; 3] {
+        v.map(|c| (c / WELD_TOL_M).floor() as i64)
+    }
+
+    fn add(&mut self, v: V3) -> u32 {
+        let c = Self::cell(v);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let Some(ids) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
+                        continue;
+                    };
+                    for &id in ids {
+                        if norm(sub(self.vertices[id as usize], v)) <= WELD_TOL_M {
+                            return id;
+                        }
+                    }
+                }
+            }
+        }
+        let id = self.vertices.len() as u32;
+        self.vertices.push(v);
+        self.cells.entry(c).or_default().push(id);
+        id
+    }
+}
 
 /// What converting one element's mesh found.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -21,8 +61,7 @@ pub(crate) struct Converted {
 
 /// Folds, welds, cleans and orients `parts` (the element's frame parts) into one mesh.
 pub(crate) fn convert(parts: &[ifc_lite_geometry::Mesh]) -> Result<Converted, String> {
-    let mut vertices: Vec<V3> = Vec::new();
-    let mut weld: HashMap<[u64; 3], u32> = HashMap::new();
+    let mut weld = Welder::default();
     let mut triangles: Vec<[u32; 3]> = Vec::new();
     for (k, part) in parts.iter().enumerate() {
         if part.positions.len() % 3 != 0 {
@@ -38,13 +77,7 @@ pub(crate) fn convert(parts: &[ifc_lite_geometry::Mesh]) -> Result<Converted, St
             if !v.iter().all(|c| c.is_finite()) {
                 return Err(format!("mesh part {k}: non-finite vertex {v:?}"));
             }
-            // +0.0 folds -0.0 so both weld together.
-            let key = v.map(|c| (c + 0.0).to_bits());
-            let id = *weld.entry(key).or_insert_with(|| {
-                vertices.push(v);
-                (vertices.len() - 1) as u32
-            });
-            remap.push(id);
+            remap.push(weld.add(v));
         }
         if part.indices.len() % 3 != 0 {
             return Err(format!(
@@ -65,7 +98,7 @@ pub(crate) fn convert(parts: &[ifc_lite_geometry::Mesh]) -> Result<Converted, St
         }
     }
     let mut mesh = TriMesh {
-        vertices,
+        vertices: weld.vertices,
         triangles,
     };
     let shells = shells(&mesh);

@@ -406,3 +406,19 @@ fn product_representation_supertype_is_read_as_a_shape() {
         blake3::hash(text.as_bytes()).to_hex().to_string()
     );
 }
+
+#[test]
+fn near_coincident_vertices_weld() {
+    // One corner of the cube written 2 µm off on one face: still one closed solid.
+    let mut m = cube_mesh([0.0; 3], false);
+    m.positions[0] += 2e-6;
+    let c = convert(&[m]).unwrap();
+    assert_eq!(c.mesh.vertices.len(), 8);
+    assert!(c.closed);
+    // 50 µm apart stays two vertices (and the cube is then open).
+    let mut m = cube_mesh([0.0; 3], false);
+    m.positions[0] += 5e-5;
+    let c = convert(&[m]).unwrap();
+    assert_eq!(c.mesh.vertices.len(), 9);
+    assert!(!c.closed);
+}
