@@ -1,7 +1,25 @@
 //! Change detection against a previous (baseline) scan: nearest neighbour through a `kiddo`
 //! k-d tree, optionally signed along a normal fitted to the baseline's neighbourhood.
+//!
+//! With plane fit, every baseline point gets its plane at build time (in parallel): the
+//! centroid `c` and the least-variance direction `n` (PCA) of its `k` nearest baseline
+//! points (itself included). A query point `p` is measured against the plane of its nearest
+//! baseline point: `signed = dot(p - c, n)`. Normals point toward the viewpoint when there
+//! is one, else away from the centroid of the whole baseline. Neighbourhoods that are not
+//! planar enough to define a normal (collinear or coincident points) fall back to the plain
+//! nearest distance.
 
-use crate::geom::V3;
+#[cfg(test)]
+mod tests;
+
+use std::fmt;
+use std::num::NonZeroUsize;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Matrix3, SymmetricEigen};
+use rayon::prelude::*;
+
+use crate::geom::{add, dot, scale, sub, V3};
 
 /// How deviations against the baseline are measured.
 #[derive(Debug, Clone, PartialEq)]
@@ -34,24 +52,249 @@ pub struct BaselineHit {
     pub signed_m: f64,
 }
 
+/// Why a baseline cannot be indexed.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum BaselineError {
+    /// A baseline point has a NaN or infinite coordinate.
+    NonFinite {
+        /// Index of the point in the baseline.
+        index: usize,
+    },
+    /// `plane_fit_k` is below 3: a plane needs three points.
+    PlaneFitK {
+        /// The value given.
+        k: usize,
+    },
+    /// More points than a `u32` index can name.
+    TooMany {
+        /// The number of points given.
+        count: usize,
+    },
+}
+
+impl BaselineError {
+    /// Stable code for logs and reports.
+    pub fn code(&self) -> &'static str {
+        match self {
+            BaselineError::NonFinite { .. } => "baseline.non_finite",
+            BaselineError::PlaneFitK { .. } => "baseline.plane_fit_k",
+            BaselineError::TooMany { .. } => "baseline.too_many",
+        }
+    }
+}
+
+impl fmt::Display for BaselineError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            BaselineError::NonFinite { index } => {
+                write!(f, "baseline point {index} has a non-finite coordinate")
+            }
+            BaselineError::PlaneFitK { k } => {
+                write!(
+                    f,
+                    "plane_fit_k = {k}: a plane fit needs at least 3 neighbours"
+                )
+            }
+            BaselineError::TooMany { count } => {
+                write!(
+                    f,
+                    "{count} baseline points: at most {} are supported",
+                    u32::MAX
+                )
+            }
+        }
+    }
+}
+
+impl std::error::Error for BaselineError {}
+
+/// A fitted plane: unit normal and offset, `dot(n, x) = offset` on the plane. A zero normal
+/// marks a neighbourhood with no defined plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Plane {
+    n: V3,
+    offset: f64,
+}
+
+type Tree = ImmutableKdTree<f64, 3>;
+
 /// k-d tree over the baseline points.
 #[derive(Debug)]
-pub struct BaselineIndex {}
+pub struct BaselineIndex {
+    tree: Option<Tree>,
+    points: Vec<V3>,
+    planes: Option<Vec<Plane>>,
+    opts: BaselineOptions,
+}
 
 impl BaselineIndex {
     /// Builds the tree.
+    ///
+    /// # Panics
+    /// On bad input (see [`BaselineIndex::try_build`] for the checked form).
     pub fn build(points: &[V3], opts: BaselineOptions) -> Self {
-        let _ = (points, opts);
-        todo!()
+        Self::try_build(points, opts).unwrap_or_else(|e| panic!("BaselineIndex::build: {e}"))
     }
-    /// Deviation of one point.
+
+    /// Builds the tree, or says which input is bad.
+    pub fn try_build(points: &[V3], opts: BaselineOptions) -> Result<Self, BaselineError> {
+        if let Some(k) = opts.plane_fit_k.filter(|&k| k < 3) {
+            return Err(BaselineError::PlaneFitK { k });
+        }
+        if let Some(index) = points.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
+            return Err(BaselineError::NonFinite { index });
+        }
+        if points.len() > u32::MAX as usize {
+            return Err(BaselineError::TooMany {
+                count: points.len(),
+            });
+        }
+        let tree = if points.is_empty() {
+            None
+        } else {
+            Some(
+                Tree::new_from_slice_parallel(points).map_err(|_| BaselineError::TooMany {
+                    count: points.len(),
+                })?,
+            )
+        };
+        let planes = match (&tree, opts.plane_fit_k) {
+            (Some(tree), Some(k)) => Some(fit_planes(tree, points, k, opts.viewpoint)),
+            _ => None,
+        };
+        Ok(BaselineIndex {
+            tree,
+            points: points.to_vec(),
+            planes,
+            opts,
+        })
+    }
+
+    /// The options the index was built with.
+    pub fn options(&self) -> &BaselineOptions {
+        &self.opts
+    }
+
+    /// Number of baseline points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when the baseline has no points (every deviation is `None`).
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Deviation of one point (`None` for an empty baseline or a non-finite point).
     pub fn deviation(&self, p: V3) -> Option<BaselineHit> {
-        let _ = p;
-        todo!()
+        let tree = self.tree.as_ref()?;
+        if !p.iter().all(|x| x.is_finite()) {
+            return None;
+        }
+        let nn = tree
+            .query(&p)
+            .nearest_one::<SquaredEuclidean<f64>>()
+            .execute();
+        let i = nn.item;
+        let q = self.points[i as usize];
+        let d = sub(p, q);
+        let distance_m = dot(d, d).sqrt();
+        let signed_m = match &self.planes {
+            Some(planes) => {
+                let pl = planes[i as usize];
+                if pl.n == [0.0; 3] {
+                    distance_m
+                } else {
+                    dot(pl.n, p) - pl.offset
+                }
+            }
+            None => distance_m,
+        };
+        Some(BaselineHit {
+            nearest: i,
+            distance_m,
+            signed_m,
+        })
     }
+
     /// Deviations of many points, in parallel, same order.
     pub fn deviations(&self, points: &[V3]) -> Vec<Option<BaselineHit>> {
-        let _ = points;
-        todo!()
+        points
+            .par_iter()
+            .with_min_len(1024)
+            .map(|&p| self.deviation(p))
+            .collect()
     }
+}
+
+/// The plane of every baseline point's `k` nearest neighbours, oriented.
+fn fit_planes(tree: &Tree, points: &[V3], k: usize, viewpoint: Option<V3>) -> Vec<Plane> {
+    let k = NonZeroUsize::new(k.min(points.len())).expect("k >= 3 and points non-empty");
+    let n = points.len() as f64;
+    let centre = scale(points.iter().fold([0.0; 3], |a, &p| add(a, p)), 1.0 / n);
+    points
+        .par_iter()
+        .with_min_len(256)
+        .map(|p| {
+            let nbrs = tree
+                .query(p)
+                .nearest_n::<SquaredEuclidean<f64>>(k)
+                .execute();
+            let pts = nbrs.iter().map(|r| points[r.item as usize]);
+            let Some((c, mut nrm)) = pca_plane(pts) else {
+                return Plane {
+                    n: [0.0; 3],
+                    offset: 0.0,
+                };
+            };
+            let toward = match viewpoint {
+                Some(v) => dot(sub(v, c), nrm) >= 0.0,
+                None => dot(sub(c, centre), nrm) >= 0.0,
+            };
+            if !toward {
+                nrm = scale(nrm, -1.0);
+            }
+            Plane {
+                n: nrm,
+                offset: dot(nrm, c),
+            }
+        })
+        .collect()
+}
+
+/// Centroid and unit normal (least-variance direction) of `pts`; `None` when the points do
+/// not span a plane (fewer than 3, collinear or coincident).
+pub fn pca_plane(pts: impl Iterator<Item = V3> + Clone) -> Option<(V3, V3)> {
+    let mut c = [0.0; 3];
+    let mut n = 0usize;
+    for p in pts.clone() {
+        c = add(c, p);
+        n += 1;
+    }
+    if n < 3 {
+        return None;
+    }
+    let c = scale(c, 1.0 / n as f64);
+    let mut m = [0.0f64; 6]; // xx xy xz yy yz zz
+    for p in pts {
+        let d = sub(p, c);
+        m[0] += d[0] * d[0];
+        m[1] += d[0] * d[1];
+        m[2] += d[0] * d[2];
+        m[3] += d[1] * d[1];
+        m[4] += d[1] * d[2];
+        m[5] += d[2] * d[2];
+    }
+    let cov = Matrix3::new(m[0], m[1], m[2], m[1], m[3], m[4], m[2], m[4], m[5]);
+    let eig = SymmetricEigen::new(cov);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+    let (l1, l2) = (eig.eigenvalues[order[1]], eig.eigenvalues[order[2]]);
+    // a plane needs two directions of real spread
+    if l2 <= 0.0 || l1 <= 1e-12 * l2 {
+        return None;
+    }
+    let v = eig.eigenvectors.column(order[0]);
+    Some((c, crate::geom::normalize([v[0], v[1], v[2]])))
 }
