@@ -1,9 +1,35 @@
 //! Registration of a scan into the design frame: a control-point / fiducial file (≥ 3 pairs,
 //! Kabsch or Umeyama with scale) with per-pair residuals, then ICP point-to-plane
-//! refinement against a [`SurfaceQuery`].
+//! refinement against a [`SurfaceQuery`](crate::geom::SurfaceQuery), and the refusal policy ([`check_residual`]).
+//!
+//! | file | what |
+//! |---|---|
+//! | `parse.rs` | the control-point file format and [`parse_control_points`] |
+//! | `fit.rs` | [`fit_control_points`]: Kabsch / Umeyama by SVD, residuals |
+//! | `icp.rs` | [`icp_point_to_plane`]: linearised point-to-plane ICP, robust weights, degeneracy |
+//! | `check.rs` | [`check_residual`], [`IcpResult::require_well_constrained`] |
+//! | `transform.rs` | [`Transform`] algebra: compose, inverse, angle, translation norm |
+//!
+//! Error codes ([`RegisterError::code`]): `wrong_field_count`, `empty_name`, `not_a_number`,
+//! `non_finite`, `duplicate_name`, `too_few_control_points`, `degenerate_control_points`,
+//! `residual_exceeded`, `invalid_bound`, `mismatched_pairs`, `invalid_options`,
+//! `invalid_transform`, `no_points`, `no_overlap`, `degenerate_geometry`.
 
-use crate::geom::{SurfaceQuery, V3};
+use crate::geom::V3;
 use std::fmt;
+
+mod check;
+mod fit;
+mod icp;
+mod parse;
+#[cfg(test)]
+mod tests;
+mod transform;
+
+pub use check::check_residual;
+pub use fit::{fit_control_points, fit_with, COLLINEAR_RATIO};
+pub use icp::{icp_point_to_plane, MAX_CONDITION};
+pub use parse::{parse_control_points, MIN_CONTROL_POINTS};
 
 /// One control point measured in the scan and known in the design.
 #[derive(Debug, Clone, PartialEq)]
@@ -78,17 +104,33 @@ pub struct Fit {
     pub max_m: f64,
 }
 
-/// Parses a control-point file (see docs/formats.md).
-pub fn parse_control_points(text: &str, file: &str) -> Result<Vec<ControlPair>, RegisterError> {
-    let _ = (text, file);
-    todo!()
+/// How ICP weights its residuals (robustness to clutter, defects and stray points).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Robust {
+    /// Every correspondence counts fully (plain least squares).
+    None,
+    /// Each iteration drops the worst `fraction` of the correspondences by |residual|
+    /// (0.1 = worst 10 %).
+    Trim {
+        /// Share dropped, in `[0, 0.9)`.
+        fraction: f64,
+    },
+    /// Huber weight: 1 up to `k_m`, then `k_m / |r|`.
+    Huber {
+        /// Threshold, metres.
+        k_m: f64,
+    },
+    /// Tukey biweight `(1 − (r/c)²)²`, 0 beyond `c_m`.
+    Tukey {
+        /// Cut-off, metres.
+        c_m: f64,
+    },
 }
 
-/// Least-squares fit of scan → design from ≥ 3 non-collinear pairs (Kabsch; Umeyama with
-/// `with_scale`).
-pub fn fit_control_points(pairs: &[ControlPair], with_scale: bool) -> Result<Fit, RegisterError> {
-    let _ = (pairs, with_scale);
-    todo!()
+impl Default for Robust {
+    fn default() -> Self {
+        Robust::Trim { fraction: 0.1 }
+    }
 }
 
 /// ICP settings.
@@ -102,6 +144,8 @@ pub struct IcpOptions {
     pub convergence_m: f64,
     /// Use at most this many scan points (evenly strided).
     pub max_points: usize,
+    /// Residual weighting (default: trim the worst 10 %).
+    pub robust: Robust,
 }
 
 impl Default for IcpOptions {
@@ -111,6 +155,7 @@ impl Default for IcpOptions {
             max_correspondence_m: 0.05,
             convergence_m: 1e-5,
             max_points: 50_000,
+            robust: Robust::default(),
         }
     }
 }
@@ -130,15 +175,15 @@ pub struct IcpResult {
     pub inlier_fraction: f64,
     /// True when the update fell below `convergence_m`.
     pub converged: bool,
-}
-
-/// Refines `init` by point-to-plane ICP of `points` (scan frame) against `target`.
-pub fn icp_point_to_plane(
-    points: &[V3],
-    target: &dyn SurfaceQuery,
-    init: &Transform,
-    opts: &IcpOptions,
-) -> Result<IcpResult, RegisterError> {
-    let _ = (points, target, init, opts);
-    todo!()
+    /// True when the scene left some direction unconstrained at the end (one plane, parallel
+    /// walls, a corridor): that part of the transform is the initial one, not a measurement.
+    /// See [`IcpResult::require_well_constrained`].
+    pub degenerate: bool,
+    /// Condition number of the (lever-arm scaled, unit-free) 6×6 normal matrix at the end;
+    /// `degenerate` is set when it exceeds [`MAX_CONDITION`].
+    pub condition_number: f64,
+    /// How many of the 6 degrees of freedom were unconstrained (0 when not degenerate).
+    pub unconstrained_dofs: usize,
+    /// Scan points used (after the strided subsample).
+    pub points_used: usize,
 }
