@@ -1,9 +1,41 @@
 //! Per-element statistics, coverage, verdicts and anomaly clusters → `report.json`.
+//!
+//! [`build`] takes the per-point results of the distance stage and returns the [`Report`]:
+//!
+//! * **Seed fields** over the attributed points (every point when the model has no elements,
+//!   i.e. change-detection mode): `compliant_pct` = share with `|signed| <= threshold`,
+//!   `max_deviation_mm` / `mean_deviation_mm` of `|signed|`, `point_count`, `threshold_mm`.
+//! * **Per element**: point count, mean / p95 / max of signed and absolute deviation (p95 exact,
+//!   nearest rank, see [`stats`]), compliant % against the element's tolerance
+//!   ([`Tolerances::for_class`]), coverage ([`coverage`]) and a verdict:
+//!   `not_scanned` when no point is attributed or coverage < `min_coverage`; else `fail` when
+//!   fewer than [`PASS_COMPLIANT_PCT`] % of its points are within tolerance (the same as "p95
+//!   of |dev| > tolerance" for the nearest-rank p95) or a reported anomaly cluster lies on it
+//!   (its dominant element, or `cluster_min_points` of its points); else `pass`. Single noisy
+//!   points never fail an element: σ = 2 mm noise against a 5 mm column puts ~1.2 % of points
+//!   over and still passes.
+//! * **Clusters** ([`cluster`]): connected regions over tolerance with a density-independent
+//!   area and centroid, largest area first.
+//!
+//! `report.json` is [`to_json`]: serde's field order, which is the declaration order here.
+
+pub mod cluster;
+pub mod coverage;
+pub mod meta;
+pub mod stats;
+#[cfg(test)]
+mod tests;
+
+pub use cluster::{MIN_CLUSTER_AREA_M2, MIN_CORE_SHARE};
+pub use coverage::{CoverageCell, CoverageGrid, MAX_CELLS};
+pub use meta::{ControlPointResidual, IcpReport, Metadata, RegistrationReport};
 
 use crate::geom::V3;
 use crate::model::Model;
+use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU32, Ordering::Relaxed};
 
 /// One scan point after registration and distance computation.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -28,6 +60,28 @@ pub struct Tolerances {
     pub default_m: f64,
     /// Class (case-insensitive, `IfcWall` covers `IfcWallStandardCase`) → tolerance.
     pub by_class: BTreeMap<String, f64>,
+}
+
+impl Tolerances {
+    /// The tolerance for an IFC class, metres. A key matches the class itself and its
+    /// `…StandardCase` / `…ElementedCase` subtypes, case-insensitively; the longest matching
+    /// key wins (so an `IfcWallStandardCase` entry beats `IfcWall`); no match → `default_m`.
+    /// Plain prefixes do not match: `IfcStair` is not `IfcStairFlight`.
+    pub fn for_class(&self, class: &str) -> f64 {
+        let class = class.to_ascii_lowercase();
+        let mut best: Option<(usize, f64)> = None;
+        for (k, &v) in &self.by_class {
+            let key = k.to_ascii_lowercase();
+            let hit = class == key
+                || class
+                    .strip_prefix(key.as_str())
+                    .is_some_and(|rest| rest == "standardcase" || rest == "elementedcase");
+            if hit && best.is_none_or(|(len, _)| key.len() > len) {
+                best = Some((key.len(), v));
+            }
+        }
+        best.map_or(self.default_m, |(_, v)| v)
+    }
 }
 
 impl Default for Tolerances {
@@ -96,6 +150,10 @@ pub struct Report {
     pub elements: Vec<ElementReport>,
     /// Anomaly clusters, largest area first.
     pub clusters: Vec<Cluster>,
+    /// How the scan was registered (set by the pipeline after [`build`]).
+    pub registration: Option<RegistrationReport>,
+    /// Provenance (set by the pipeline after [`build`]).
+    pub metadata: Option<Metadata>,
 }
 
 /// One element's result.
@@ -123,6 +181,10 @@ pub struct ElementReport {
     pub coverage_pct: f64,
     /// Design surface area, m².
     pub design_area_m2: f64,
+    /// Scanned part of the design surface, m².
+    pub covered_area_m2: f64,
+    /// Reported anomaly clusters on this element.
+    pub cluster_count: u64,
     /// `pass`, `fail` or `not_scanned`.
     pub verdict: &'static str,
 }
@@ -147,8 +209,12 @@ pub struct Cluster {
     pub point_count: u64,
     /// Centroid of the affected design surface, metres.
     pub centroid: V3,
-    /// Bounding-box extent, metres.
+    /// Bounding-box extent of the cluster's reference surface points, metres.
     pub extent_m: V3,
+    /// Low corner of that box, metres.
+    pub bbox_min: V3,
+    /// High corner of that box, metres.
+    pub bbox_max: V3,
     /// Affected surface area, m².
     pub area_m2: f64,
     /// Median signed deviation, mm (the defect's depth or height).
@@ -157,8 +223,436 @@ pub struct Cluster {
     pub peak_mm: f64,
 }
 
+/// An element passes only with at least this share of its points within tolerance, percent.
+pub const PASS_COMPLIANT_PCT: f64 = 95.0;
+/// A point covers surface only when `|signed|` is within this many tolerances (farther points
+/// are clutter or gross defects, not evidence that the design surface was seen).
+pub const COVERAGE_PLAUSIBLE_FACTOR: f64 = 10.0;
+
+/// Why a report could not be built. Every variant names what is wrong and where.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum ReportError {
+    /// A [`ReportOptions`] field is out of range.
+    BadOption {
+        /// Field name.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+        /// What it must be.
+        expected: &'static str,
+    },
+    /// A class tolerance (or the default) is not a finite number > 0.
+    BadTolerance {
+        /// Class key, or `default_m`.
+        class: String,
+        /// Its value, metres.
+        value: f64,
+    },
+    /// A point result names an element the model does not have.
+    ElementOutOfRange {
+        /// Index of the point result.
+        index: usize,
+        /// Element index it names.
+        element: u32,
+        /// Elements in the model.
+        elements: usize,
+    },
+    /// A point result names a triangle its element does not have.
+    TriangleOutOfRange {
+        /// Index of the point result.
+        index: usize,
+        /// GlobalId of the element.
+        element: String,
+        /// Triangle index it names.
+        triangle: u32,
+        /// Triangles in the element's mesh.
+        triangles: usize,
+    },
+    /// A point result holds NaN or infinity.
+    NonFinite {
+        /// Index of the point result.
+        index: usize,
+        /// `point`, `surface` or `signed_m`.
+        field: &'static str,
+    },
+    /// An element's mesh is broken.
+    BadMesh {
+        /// GlobalId of the element.
+        element: String,
+        /// Triangle index.
+        triangle: usize,
+        /// What is wrong.
+        what: String,
+    },
+}
+
+impl ReportError {
+    /// Stable error code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            ReportError::BadOption { .. } => "report.bad_option",
+            ReportError::BadTolerance { .. } => "report.bad_tolerance",
+            ReportError::ElementOutOfRange { .. } => "report.element_out_of_range",
+            ReportError::TriangleOutOfRange { .. } => "report.triangle_out_of_range",
+            ReportError::NonFinite { .. } => "report.non_finite",
+            ReportError::BadMesh { .. } => "report.bad_mesh",
+        }
+    }
+}
+
+impl std::fmt::Display for ReportError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReportError::BadOption {
+                name,
+                value,
+                expected,
+            } => write!(f, "report option {name} = {value}: must be {expected}"),
+            ReportError::BadTolerance { class, value } => {
+                write!(f, "tolerance for {class} = {value} m: must be a finite number > 0")
+            }
+            ReportError::ElementOutOfRange {
+                index,
+                element,
+                elements,
+            } => write!(
+                f,
+                "point result #{index}: element {element} out of range (model has {elements} elements)"
+            ),
+            ReportError::TriangleOutOfRange {
+                index,
+                element,
+                triangle,
+                triangles,
+            } => write!(
+                f,
+                "point result #{index}: triangle {triangle} out of range (element {element} has {triangles} triangles)"
+            ),
+            ReportError::NonFinite { index, field } => {
+                write!(f, "point result #{index}: {field} is not finite")
+            }
+            ReportError::BadMesh {
+                element,
+                triangle,
+                what,
+            } => write!(f, "element {element}, triangle {triangle}: {what}"),
+        }
+    }
+}
+
+impl std::error::Error for ReportError {}
+
+fn check_options(opts: &ReportOptions) -> Result<(), ReportError> {
+    let positive = |name: &'static str, value: f64| {
+        if value.is_finite() && value > 0.0 {
+            Ok(())
+        } else {
+            Err(ReportError::BadOption {
+                name,
+                value,
+                expected: "a finite number > 0",
+            })
+        }
+    };
+    positive("threshold_m", opts.threshold_m)?;
+    positive("cluster_link_m", opts.cluster_link_m)?;
+    if !(0.0..=1.0).contains(&opts.min_coverage) {
+        return Err(ReportError::BadOption {
+            name: "min_coverage",
+            value: opts.min_coverage,
+            expected: "a share between 0 and 1",
+        });
+    }
+    let t = &opts.tolerances;
+    let tols = std::iter::once(("default_m", t.default_m))
+        .chain(t.by_class.iter().map(|(k, &v)| (k.as_str(), v)));
+    for (class, value) in tols {
+        if !(value.is_finite() && value > 0.0) {
+            return Err(ReportError::BadTolerance {
+                class: class.to_string(),
+                value,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_results(model: &Model, results: &[PointResult]) -> Result<(), ReportError> {
+    let finite = |v: V3| v.iter().all(|c| c.is_finite());
+    let bad = results.par_iter().enumerate().find_first(|(_, r)| {
+        !finite(r.point)
+            || !finite(r.surface)
+            || !r.signed_m.is_finite()
+            || r.element.is_some_and(|e| {
+                model
+                    .elements
+                    .get(e as usize)
+                    .is_none_or(|el| r.triangle as usize >= el.mesh.triangles.len())
+            })
+    });
+    let Some((index, r)) = bad else {
+        return Ok(());
+    };
+    let err = if !finite(r.point) {
+        ReportError::NonFinite {
+            index,
+            field: "point",
+        }
+    } else if !finite(r.surface) {
+        ReportError::NonFinite {
+            index,
+            field: "surface",
+        }
+    } else if !r.signed_m.is_finite() {
+        ReportError::NonFinite {
+            index,
+            field: "signed_m",
+        }
+    } else {
+        let e = r.element.unwrap_or(0);
+        match model.elements.get(e as usize) {
+            None => ReportError::ElementOutOfRange {
+                index,
+                element: e,
+                elements: model.elements.len(),
+            },
+            Some(el) => ReportError::TriangleOutOfRange {
+                index,
+                element: el.global_id.clone(),
+                triangle: r.triangle,
+                triangles: el.mesh.triangles.len(),
+            },
+        }
+    };
+    Err(err)
+}
+
 /// Builds the report from per-point results.
+///
+/// # Panics
+/// On invalid input (see [`ReportError`]); [`try_build`] returns the error instead.
 pub fn build(model: &Model, results: &[PointResult], opts: &ReportOptions) -> Report {
-    let _ = (model, results, opts);
-    todo!()
+    match try_build(model, results, opts) {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// [`build`], returning bad input as an error.
+pub fn try_build(
+    model: &Model,
+    results: &[PointResult],
+    opts: &ReportOptions,
+) -> Result<Report, ReportError> {
+    try_build_with_coverage(model, results, opts).map(|(r, _)| r)
+}
+
+/// [`try_build`], also returning the coverage grid (cells and their covered flags) for
+/// renderers.
+pub fn try_build_with_coverage(
+    model: &Model,
+    results: &[PointResult],
+    opts: &ReportOptions,
+) -> Result<(Report, CoverageGrid), ReportError> {
+    check_options(opts)?;
+    let grid = CoverageGrid::build(model, opts.coverage_cell_m, opts.coverage_radius_m)?;
+    check_results(model, results)?;
+    let ne = model.elements.len();
+    let tol: Vec<f64> = model
+        .elements
+        .iter()
+        .map(|e| opts.tolerances.for_class(&e.class))
+        .collect();
+    let ncell = grid.cells().len();
+    let cell_all: Vec<AtomicU32> = (0..ncell).map(|_| AtomicU32::new(0)).collect();
+    let cell_over: Vec<AtomicU32> = (0..ncell).map(|_| AtomicU32::new(0)).collect();
+
+    // Pass 1, parallel: coverage, per-cell counts, candidates, group sizes.
+    let (group_n, cands) = results
+        .par_chunks(1 << 14)
+        .fold(
+            || (vec![0u64; ne + 1], Vec::new()),
+            |(mut n, mut cands), chunk| {
+                for r in chunk {
+                    let a = r.signed_m.abs();
+                    match r.element {
+                        Some(e) => {
+                            n[e as usize] += 1;
+                            let t = tol[e as usize];
+                            let home = grid.home_cell(e, r.triangle, r.surface);
+                            if let Some(h) = home {
+                                cell_all[h as usize].fetch_add(1, Relaxed);
+                                if a > t {
+                                    cell_over[h as usize].fetch_add(1, Relaxed);
+                                }
+                            }
+                            if a <= COVERAGE_PLAUSIBLE_FACTOR * t {
+                                grid.mark(e, r.triangle, r.surface);
+                            }
+                            if a > t {
+                                cands.push(cluster::Candidate::new(
+                                    r.point, r.surface, r.signed_m, r.element, home,
+                                ));
+                            }
+                        }
+                        None => {
+                            n[ne] += 1;
+                            if a > opts.threshold_m {
+                                cands.push(cluster::Candidate::new(
+                                    r.point, r.surface, r.signed_m, None, None,
+                                ));
+                            }
+                        }
+                    }
+                }
+                (n, cands)
+            },
+        )
+        .reduce(
+            || (vec![0u64; ne + 1], Vec::new()),
+            |(mut n, mut c), (n2, c2)| {
+                n.iter_mut().zip(n2).for_each(|(a, b)| *a += b);
+                c.extend(c2);
+                (n, c)
+            },
+        );
+
+    // Pass 2: signed values grouped by element (last group: unattributed), in input order.
+    let mut start = Vec::with_capacity(ne + 2);
+    start.push(0usize);
+    for &n in &group_n {
+        start.push(start.last().copied().unwrap_or(0) + n as usize);
+    }
+    let mut buf = vec![0.0f64; results.len()];
+    let mut pos = start.clone();
+    for r in results {
+        let g = r.element.map_or(ne, |e| e as usize);
+        buf[pos[g]] = r.signed_m;
+        pos[g] += 1;
+    }
+    let mut slices: Vec<&mut [f64]> = Vec::with_capacity(ne + 1);
+    let mut rest = buf.as_mut_slice();
+    for &n in &group_n {
+        let (a, b) = rest.split_at_mut(n as usize);
+        slices.push(a);
+        rest = b;
+    }
+    let group: Vec<stats::GroupStats> = slices
+        .into_par_iter()
+        .enumerate()
+        .map(|(g, s)| {
+            let t = tol.get(g).copied().unwrap_or(opts.threshold_m);
+            stats::group_stats(s, t, opts.threshold_m)
+        })
+        .collect();
+
+    // Clusters.
+    let all: Vec<u32> = cell_all.into_iter().map(AtomicU32::into_inner).collect();
+    let over: Vec<u32> = cell_over.into_iter().map(AtomicU32::into_inner).collect();
+    let counts = cluster::CellCounts {
+        all: &all,
+        over: &over,
+    };
+    let found = cluster::find(
+        model,
+        &grid,
+        &counts,
+        &cands,
+        opts.cluster_link_m,
+        opts.cluster_min_points,
+    );
+    let mut cluster_count = vec![0u64; ne];
+    for f in &found {
+        let dominant = f.cluster.element.as_deref();
+        for &(e, n) in &f.per_element {
+            let el = &model.elements[e as usize];
+            if n as usize >= opts.cluster_min_points || dominant == Some(el.global_id.as_str()) {
+                cluster_count[e as usize] += 1;
+            }
+        }
+    }
+
+    // Per element.
+    let mm = |m: f64| m * 1000.0;
+    let pct = |k: u64, n: u64| {
+        if n == 0 {
+            0.0
+        } else {
+            100.0 * k as f64 / n as f64
+        }
+    };
+    let (mut design_total, mut covered_total) = (0.0, 0.0);
+    let mut elements = Vec::with_capacity(ne);
+    for (i, e) in model.elements.iter().enumerate() {
+        let s = &group[i];
+        let design = e.area();
+        let covered = grid.covered_area(i);
+        design_total += design;
+        covered_total += covered;
+        let coverage = if design > 0.0 { covered / design } else { 0.0 };
+        let compliant_pct = pct(s.within_tol, s.n);
+        let verdict = if s.n == 0 || coverage < opts.min_coverage || design <= 0.0 {
+            "not_scanned"
+        } else if compliant_pct < PASS_COMPLIANT_PCT || cluster_count[i] > 0 {
+            "fail"
+        } else {
+            "pass"
+        };
+        let nf = s.n.max(1) as f64;
+        elements.push(ElementReport {
+            global_id: e.global_id.clone(),
+            class: e.class.clone(),
+            name: e.name.clone(),
+            storey: e.storey.clone(),
+            point_count: s.n,
+            tolerance_mm: mm(tol[i]),
+            signed_mm: Stats {
+                mean: mm(s.sum_signed / nf),
+                p95: mm(s.p95_signed),
+                max: mm(s.peak_signed),
+            },
+            abs_mm: Stats {
+                mean: mm(s.sum_abs / nf),
+                p95: mm(s.p95_abs),
+                max: mm(s.max_abs),
+            },
+            compliant_pct,
+            coverage_pct: 100.0 * coverage,
+            design_area_m2: design,
+            covered_area_m2: covered,
+            cluster_count: cluster_count[i],
+            verdict,
+        });
+    }
+
+    // Seed fields.
+    let seed: &[stats::GroupStats] = if ne == 0 { &group[ne..] } else { &group[..ne] };
+    let n: u64 = seed.iter().map(|s| s.n).sum();
+    let sum_abs: f64 = seed.iter().map(|s| s.sum_abs).sum();
+    let max_abs = seed.iter().map(|s| s.max_abs).fold(0.0, f64::max);
+    let within: u64 = seed.iter().map(|s| s.within_threshold).sum();
+    let report = Report {
+        compliant_pct: pct(within, n),
+        max_deviation_mm: mm(max_abs),
+        mean_deviation_mm: if n == 0 { 0.0 } else { mm(sum_abs / n as f64) },
+        point_count: n,
+        threshold_mm: mm(opts.threshold_m),
+        coverage_pct: if design_total > 0.0 {
+            100.0 * covered_total / design_total
+        } else {
+            0.0
+        },
+        elements,
+        clusters: found.into_iter().map(|f| f.cluster).collect(),
+        registration: None,
+        metadata: None,
+    };
+    Ok((report, grid))
+}
+
+/// `report.json`: pretty-printed, fields in declaration order.
+pub fn to_json(report: &Report) -> String {
+    // Serialising these plain structs cannot fail (non-finite floats become null).
+    serde_json::to_string_pretty(report).unwrap_or_default()
 }

@@ -1,0 +1,316 @@
+//! Anomaly clusters: connected regions of points over their element's tolerance.
+//!
+//! Candidates are the points with `|signed|` above their element's tolerance (unattributed
+//! points: above the global threshold). Two candidates closer than `cluster_link_m` are
+//! linked; the components (union-find over a voxel hash of side `link / √3`, so that all points
+//! of one voxel are linked without a test, and voxel pairs already joined are skipped) are the
+//! clusters. A component is reported when
+//!
+//! * it has at least `cluster_min_points` points,
+//! * its area is at least [`MIN_CLUSTER_AREA_M2`], and
+//! * at least [`MIN_CORE_SHARE`] of its points lie in coverage cells where most points exceed
+//!   the tolerance. A real defect fills its cells; scattered noise exceedances (2.5 σ noise
+//!   against a 5 mm column tolerance puts 1.2 % of points over, and at 1 pt/cm² those do link
+//!   into chains of dozens of points) never hold a majority of a cell.
+//!
+//! Area and centroid are density-independent: every coverage cell a cluster's points fall in
+//! contributes `cell area × (cluster points in the cell / all points in the cell)`, placed at
+//! the cell's centroid when the cluster holds all its points, else at the mean surface point of
+//! the cluster's points in it. So the area is the surface the cluster's points stand for, with
+//! no `radius` halo (a halo would make a 0.5 m² disk read 0.63 m² at 5 cm), and a density
+//! gradient across a defect does not pull the centroid. Points without a cell (unattributed,
+//! baseline mode) count `cell²` per distinct voxel of side `coverage_cell_m` they occupy, at the
+//! mean of their reference points (approximate: exact for axis-aligned surfaces).
+
+use super::coverage::{voxel, CoverageGrid, VoxelMap};
+use super::stats::median;
+use super::Cluster;
+use crate::geom::{sub, Aabb, V3};
+use crate::model::Model;
+
+/// Clusters covering less surface are dropped as noise, m².
+pub const MIN_CLUSTER_AREA_M2: f64 = 0.005;
+/// Smallest share of a cluster's points that must sit in cells where most points exceed the
+/// tolerance.
+pub const MIN_CORE_SHARE: f64 = 0.25;
+
+const NONE: u32 = u32::MAX;
+
+/// A point over tolerance.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Candidate {
+    pub point: V3,
+    pub surface: V3,
+    pub signed_m: f64,
+    /// Element index or `NONE`.
+    pub element: u32,
+    /// Home coverage cell or `NONE`.
+    pub home: u32,
+}
+
+impl Candidate {
+    pub fn new(
+        point: V3,
+        surface: V3,
+        signed_m: f64,
+        element: Option<u32>,
+        home: Option<u32>,
+    ) -> Self {
+        Candidate {
+            point,
+            surface,
+            signed_m,
+            element: element.unwrap_or(NONE),
+            home: home.unwrap_or(NONE),
+        }
+    }
+}
+
+struct UnionFind(Vec<u32>);
+
+impl UnionFind {
+    fn find(&mut self, mut x: u32) -> u32 {
+        while self.0[x as usize] != x {
+            let p = self.0[x as usize];
+            self.0[x as usize] = self.0[p as usize];
+            x = p;
+        }
+        x
+    }
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            self.0[hi as usize] = lo;
+        }
+    }
+}
+
+/// Components of candidates closer than `link` (each a list of candidate indices, in order).
+pub(crate) fn components(cands: &[Candidate], link: f64) -> Vec<Vec<u32>> {
+    let s = link / 3f64.sqrt() * (1.0 - 1e-12);
+    let mut keyed: Vec<([i64; 3], u32)> = cands
+        .iter()
+        .enumerate()
+        .map(|(i, c)| (voxel(c.point, s), i as u32))
+        .collect();
+    keyed.sort_unstable();
+    let mut voxels: VoxelMap<(u32, u32)> = VoxelMap::default();
+    let mut uf = UnionFind((0..cands.len() as u32).collect());
+    let mut i = 0;
+    let mut spans = Vec::new();
+    while i < keyed.len() {
+        let mut j = i;
+        while j < keyed.len() && keyed[j].0 == keyed[i].0 {
+            uf.union(keyed[i].1, keyed[j].1);
+            j += 1;
+        }
+        voxels.insert(keyed[i].0, (i as u32, j as u32));
+        spans.push((keyed[i].0, i, j));
+        i = j;
+    }
+    let mut offsets = Vec::new();
+    for dx in -2i64..=2 {
+        for dy in -2i64..=2 {
+            for dz in -2i64..=2 {
+                let corner = dx.abs() == 2 && dy.abs() == 2 && dz.abs() == 2;
+                if (dx, dy, dz) > (0, 0, 0) && !corner {
+                    offsets.push([dx, dy, dz]);
+                }
+            }
+        }
+    }
+    let l2 = link * link;
+    for &(k, a0, a1) in &spans {
+        for o in &offsets {
+            let Some(&(b0, b1)) = voxels.get(&[k[0] + o[0], k[1] + o[1], k[2] + o[2]]) else {
+                continue;
+            };
+            let (pa, pb) = (keyed[a0].1, keyed[b0 as usize].1);
+            if uf.find(pa) == uf.find(pb) {
+                continue;
+            }
+            'pairs: for &(_, x) in &keyed[a0..a1] {
+                for &(_, y) in &keyed[b0 as usize..b1 as usize] {
+                    let d = sub(cands[x as usize].point, cands[y as usize].point);
+                    if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < l2 {
+                        uf.union(x, y);
+                        break 'pairs;
+                    }
+                }
+            }
+        }
+    }
+    let mut by_root: Vec<Vec<u32>> = Vec::new();
+    let mut slot = vec![NONE; cands.len()];
+    for x in 0..cands.len() as u32 {
+        let r = uf.find(x) as usize;
+        if slot[r] == NONE {
+            slot[r] = by_root.len() as u32;
+            by_root.push(Vec::new());
+        }
+        by_root[slot[r] as usize].push(x);
+    }
+    by_root
+}
+
+/// Per-cell point counts from the main pass.
+pub(crate) struct CellCounts<'a> {
+    /// Points whose home is the cell.
+    pub all: &'a [u32],
+    /// Of those, points over tolerance.
+    pub over: &'a [u32],
+}
+
+/// A reported cluster with the element point counts the verdicts need.
+#[derive(Debug)]
+pub(crate) struct Found {
+    pub cluster: Cluster,
+    /// `(element index, points)` for every element holding points of the cluster.
+    pub per_element: Vec<(u32, u64)>,
+}
+
+/// Clusters of `cands`, largest area first.
+pub(crate) fn find(
+    model: &Model,
+    grid: &CoverageGrid,
+    counts: &CellCounts<'_>,
+    cands: &[Candidate],
+    link: f64,
+    min_points: usize,
+) -> Vec<Found> {
+    let mut out = Vec::new();
+    for comp in components(cands, link) {
+        if comp.len() < min_points.max(1) {
+            continue;
+        }
+        if let Some(f) = summarise(model, grid, counts, cands, &comp) {
+            out.push(f);
+        }
+    }
+    out.sort_by(|a, b| {
+        b.cluster
+            .area_m2
+            .total_cmp(&a.cluster.area_m2)
+            .then(b.cluster.point_count.cmp(&a.cluster.point_count))
+            .then(
+                a.cluster
+                    .centroid
+                    .partial_cmp(&b.cluster.centroid)
+                    .unwrap_or(std::cmp::Ordering::Equal),
+            )
+    });
+    out
+}
+
+fn summarise(
+    model: &Model,
+    grid: &CoverageGrid,
+    counts: &CellCounts<'_>,
+    cands: &[Candidate],
+    comp: &[u32],
+) -> Option<Found> {
+    let n = comp.len();
+    // Element tally.
+    let mut per_element: Vec<(u32, u64)> = Vec::new();
+    let mut elems: Vec<u32> = comp.iter().map(|&i| cands[i as usize].element).collect();
+    elems.sort_unstable();
+    for e in elems {
+        match per_element.last_mut() {
+            Some((le, c)) if *le == e => *c += 1,
+            _ => per_element.push((e, 1)),
+        }
+    }
+    // Core share.
+    let core = comp
+        .iter()
+        .filter(|&&i| {
+            let h = cands[i as usize].home;
+            h != NONE && 2 * counts.over[h as usize] > counts.all[h as usize]
+        })
+        .count();
+    let has_cells = comp.iter().any(|&i| cands[i as usize].home != NONE);
+    if has_cells && (core as f64) < MIN_CORE_SHARE * n as f64 {
+        return None;
+    }
+    // Area and centroid, cell by cell.
+    let mut by_cell: Vec<(u32, u32)> = comp.iter().map(|&i| (cands[i as usize].home, i)).collect();
+    by_cell.sort_unstable();
+    let (mut area, mut wsum) = (0.0, [0.0; 3]);
+    let mut k = 0;
+    while k < by_cell.len() && by_cell[k].0 != NONE {
+        let cell = by_cell[k].0;
+        let mut j = k;
+        let mut mean = [0.0; 3];
+        while j < by_cell.len() && by_cell[j].0 == cell {
+            let s = cands[by_cell[j].1 as usize].surface;
+            (0..3).for_each(|a| mean[a] += s[a]);
+            j += 1;
+        }
+        let m = (j - k) as f64;
+        let all = f64::from(counts.all[cell as usize]).max(m);
+        let c = grid.cells()[cell as usize];
+        let w = c.area_m2 * (m / all);
+        let at = if m >= all {
+            c.center
+        } else {
+            mean.map(|v| v / m)
+        };
+        area += w;
+        (0..3).for_each(|a| wsum[a] += w * at[a]);
+        k = j;
+    }
+    // Points without a cell: one cell² per occupied voxel.
+    if k < by_cell.len() {
+        let h = grid.cell_m();
+        let mut vox: VoxelMap<(V3, u32)> = VoxelMap::default();
+        for &(_, i) in &by_cell[k..] {
+            let s = cands[i as usize].surface;
+            let e = vox.entry(voxel(s, h)).or_insert(([0.0; 3], 0));
+            (0..3).for_each(|a| e.0[a] += s[a]);
+            e.1 += 1;
+        }
+        let mut cells: Vec<_> = vox.into_values().collect();
+        cells.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap_or(std::cmp::Ordering::Equal));
+        for (sum, m) in cells {
+            let w = h * h;
+            area += w;
+            (0..3).for_each(|a| wsum[a] += w * sum[a] / f64::from(m));
+        }
+    }
+    if area < MIN_CLUSTER_AREA_M2 {
+        return None;
+    }
+    let mut bbox = Aabb::empty();
+    let mut signed: Vec<f64> = Vec::with_capacity(n);
+    let mut peak = 0.0f64;
+    for &i in comp {
+        let c = &cands[i as usize];
+        bbox.grow(c.surface);
+        signed.push(c.signed_m);
+        if c.signed_m.abs() > peak.abs() {
+            peak = c.signed_m;
+        }
+    }
+    let centroid = wsum.map(|v| v / area);
+    let dominant = per_element
+        .iter()
+        .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0)))
+        .map(|&(e, _)| e)
+        .filter(|&e| e != NONE);
+    per_element.retain(|&(e, _)| e != NONE);
+    Some(Found {
+        cluster: Cluster {
+            element: dominant.map(|e| model.elements[e as usize].global_id.clone()),
+            point_count: n as u64,
+            centroid,
+            extent_m: sub(bbox.max, bbox.min),
+            bbox_min: bbox.min,
+            bbox_max: bbox.max,
+            area_m2: area,
+            median_mm: median(&mut signed) * 1000.0,
+            peak_mm: peak * 1000.0,
+        },
+        per_element,
+    })
+}
