@@ -1,0 +1,578 @@
+//! `heatmap.png`: the plan of all points by deviation class, elevation tiles of the worst
+//! elements, legend and title.
+
+use super::canvas::{Canvas, Rgb, INK};
+use super::colour::{self, deviation_colour};
+use super::raster::{element_projection, LabelMap, Projection, Rect, View};
+use super::{fit_text, fmt_mm, fmt_signed_mm, no_data, scale_bar, swatch, Metrics, MAX_TILES};
+use super::{side_px, threshold_m, RenderOptions};
+use crate::geom::Aabb;
+use crate::model::Model;
+use crate::report::{ElementReport, PointResult, Report};
+use std::collections::BTreeMap;
+
+/// Pixel key outside every drawing area.
+const OUTSIDE: f64 = -2.0;
+/// Pixel key of a drawing area with no point yet.
+const EMPTY: f64 = -1.0;
+/// Pixel key of a point attributed to no element (any attributed point beats it).
+const CLUTTER: f64 = -0.5;
+
+/// Cluster marker colour (blue: apart from the green..red deviation scale).
+pub(crate) const MARKER: Rgb = [20, 60, 200];
+/// Element footprint fill under the points.
+const FOOTPRINT: Rgb = [243, 243, 243];
+/// Element footprint outline under the points.
+const FOOTPRINT_EDGE: Rgb = [160, 160, 160];
+/// Panel frames.
+const FRAME: Rgb = [200, 200, 200];
+
+/// One elevation tile: which element, how it is projected and where it is drawn.
+struct Tile<'a> {
+    report: &'a ElementReport,
+    element: Option<usize>,
+    proj: Projection,
+    content: Rect,
+    view: View,
+}
+
+/// Where things went on the heatmap (for tests and callers that annotate further).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Layout {
+    /// The plan panel's drawing area.
+    pub plan_content: Rect,
+    /// The plan's world → pixel view.
+    pub plan_view: View,
+    /// Per tile: element GlobalId, drawing area, projection and view, worst first.
+    pub tiles: Vec<(String, Rect, Projection, View)>,
+    /// Top of the legend band, pixels.
+    pub legend_y: i64,
+}
+
+/// Draws the heatmap canvas.
+pub(crate) fn draw(
+    model: &Model,
+    results: &[PointResult],
+    report: &Report,
+    opts: &RenderOptions,
+) -> (Canvas, Layout) {
+    let side = side_px(opts);
+    let t_m = threshold_m(opts);
+    let m = Metrics::for_side(side);
+    let (w, h) = (side, side * 3 / 4);
+    let mut c = Canvas::new(w, h);
+    let (wi, hi) = (w as i64, h as i64);
+
+    let title_h = m.margin + 2 * m.line + m.margin / 2;
+    let legend_h = m.margin + 2 * m.line + m.margin;
+    let body = Rect {
+        x: m.margin,
+        y: title_h,
+        w: wi - 2 * m.margin,
+        h: (hi - title_h - legend_h).max(1),
+    };
+
+    let by_id: BTreeMap<&str, usize> = model
+        .elements
+        .iter()
+        .enumerate()
+        .rev()
+        .map(|(i, e)| (e.global_id.as_str(), i))
+        .collect();
+    let chosen = choose_tiles(report);
+    let (plan_panel, tiles_area) = if chosen.is_empty() {
+        (body, None)
+    } else {
+        let pw = body.w * 56 / 100;
+        (
+            Rect { w: pw, ..body },
+            Some(Rect {
+                x: body.x + pw + m.margin,
+                w: body.w - pw - m.margin,
+                ..body
+            }),
+        )
+    };
+
+    // The plan panel: heading, then the view of the model (or of the points without one).
+    c.stroke_rect(
+        plan_panel.x,
+        plan_panel.y,
+        plan_panel.w,
+        plan_panel.h,
+        FRAME,
+    );
+    c.text(
+        plan_panel.x + m.margin,
+        plan_panel.y + m.margin / 2,
+        "Plan (top view, X right, Y up)",
+        m.scale,
+        INK,
+    );
+    let plan_content = inset(plan_panel, m.margin, m.margin / 2 + m.line);
+    let has_model = model.elements.iter().any(|e| !e.bbox().is_empty());
+    let bounds = if has_model {
+        model.bbox()
+    } else {
+        points_bbox(results)
+    };
+    let plan_view = fit_bounds(&bounds, plan_content);
+    let mut footprints = LabelMap::new(plan_content);
+    for i in super::plan::paint_order(model) {
+        footprints.paint_mesh(
+            &model.elements[i].mesh,
+            Projection::Plan,
+            &plan_view,
+            i as u32,
+        );
+    }
+    paint_labels(&mut c, &footprints, FOOTPRINT, Some(FOOTPRINT_EDGE));
+
+    // Tiles: frames, titles, silhouettes.
+    let mut tiles = Vec::new();
+    if let Some(area) = tiles_area {
+        let cells = grid(area, chosen.len(), m.margin / 2);
+        for (er, cell) in chosen.iter().zip(cells) {
+            let element = by_id.get(er.global_id.as_str()).copied();
+            tiles.push(draw_tile_frame(&mut c, model, er, element, cell, &m));
+        }
+    }
+
+    // Points: one pass, per pixel the largest |deviation| wins.
+    let mut key = vec![OUTSIDE; w as usize * h as usize];
+    for r in std::iter::once(&plan_content).chain(tiles.iter().map(|t| &t.content)) {
+        for y in r.y.max(0)..(r.y + r.h).min(hi) {
+            for x in r.x.max(0)..(r.x + r.w).min(wi) {
+                key[(y * wi + x) as usize] = EMPTY;
+            }
+        }
+    }
+    let mut tile_of = vec![u8::MAX; model.elements.len()];
+    for (k, t) in tiles.iter().enumerate() {
+        if let Some(e) = t.element {
+            tile_of[e] = k as u8;
+        }
+    }
+    let mut finite_points = 0usize;
+    for r in results {
+        let p = r.point;
+        if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite() && r.signed_m.is_finite()) {
+            continue;
+        }
+        finite_points += 1;
+        let elem = r
+            .element
+            .map(|e| e as usize)
+            .filter(|&e| e < model.elements.len());
+        let k = if has_model && elem.is_none() {
+            CLUTTER
+        } else {
+            r.signed_m.abs()
+        };
+        let (x, y) = plan_view.pixel(p[0], p[1]);
+        if plan_content.contains(x, y) {
+            let i = (y * wi + x) as usize;
+            if k > key[i] {
+                key[i] = k;
+            }
+        }
+        if let Some(e) = elem {
+            let ti = tile_of[e];
+            if ti != u8::MAX {
+                let t = &tiles[ti as usize];
+                let (a, b) = t.proj.project(p);
+                let (x, y) = t.view.pixel(a, b);
+                if t.content.contains(x, y) {
+                    let i = (y * wi + x) as usize;
+                    if k > key[i] {
+                        key[i] = k;
+                    }
+                }
+            }
+        }
+    }
+    let key = dilate(&key, wi, hi);
+    let mut any_clutter = false;
+    for (i, &k) in key.iter().enumerate() {
+        let colour = if k >= 0.0 {
+            deviation_colour(k, t_m)
+        } else if k == CLUTTER {
+            any_clutter = true;
+            colour::CLUTTER
+        } else {
+            continue;
+        };
+        c.set(i as i64 % wi, i as i64 / wi, colour);
+    }
+
+    // Outlines over the tile points, then cluster markers.
+    for t in &tiles {
+        if let Some(e) = t.element {
+            let mut sil = LabelMap::new(t.content);
+            sil.paint_mesh(&model.elements[e].mesh, t.proj, &t.view, 0);
+            outline(&mut c, &sil, [70, 70, 70]);
+        }
+    }
+    for (n, cl) in report.clusters.iter().enumerate() {
+        let r_m = (cl.area_m2.max(0.0) / std::f64::consts::PI).sqrt();
+        let label = format!("{}", n + 1);
+        let p = cl.centroid;
+        let (x, y) = plan_view.to_px(p[0], p[1]);
+        if plan_content.contains(x as i64, y as i64) {
+            marker(&mut c, x, y, r_m * plan_view.px_per_m, &label, &m);
+        }
+        for t in &tiles {
+            if cl.element.as_deref() == Some(t.report.global_id.as_str()) {
+                let (a, b) = t.proj.project(p);
+                let (x, y) = t.view.to_px(a, b);
+                marker(&mut c, x, y, r_m * t.view.px_per_m, &label, &m);
+            }
+        }
+    }
+    if finite_points == 0 {
+        let note = if has_model {
+            "no data: no scan points"
+        } else {
+            "no data"
+        };
+        no_data(&mut c, plan_content, note, &m);
+    }
+
+    // Title.
+    let source = if model.source.is_empty() {
+        String::new()
+    } else {
+        format!(" - {}", model.source)
+    };
+    let l1 = fit_text(&format!("Deviation heatmap{source}"), wi - 2 * m.margin, &m);
+    c.text(m.margin, m.margin, &l1, m.scale, INK);
+    let l2 = format!(
+        "compliant {:.1} %  |  coverage {:.1} %  |  {} points  |  T {} mm  |  max {} mm  |  {} clusters",
+        report.compliant_pct,
+        report.coverage_pct,
+        report.point_count,
+        fmt_mm(t_m * 1000.0),
+        fmt_mm(report.max_deviation_mm),
+        report.clusters.len()
+    );
+    let l2 = fit_text(&l2, wi - 2 * m.margin, &m);
+    c.text(m.margin, m.margin + m.line, &l2, m.scale, INK);
+
+    // Legend: colour bar, clutter swatch, scale bar, sign note.
+    let ly = hi - legend_h + m.margin;
+    // No scale bar without anything to measure.
+    let bar_px_per_m = if bounds.is_empty() {
+        f64::NAN
+    } else {
+        plan_view.px_per_m
+    };
+    legend(&mut c, m.margin, ly, t_m, any_clutter, bar_px_per_m, &m);
+    let layout = Layout {
+        plan_content,
+        plan_view,
+        tiles: tiles
+            .iter()
+            .map(|t| (t.report.global_id.clone(), t.content, t.proj, t.view))
+            .collect(),
+        legend_y: hi - legend_h,
+    };
+    (c, layout)
+}
+
+/// Elements to tile: failing or holding a cluster, worst max |deviation| first (report order
+/// breaks ties), at most [`MAX_TILES`].
+fn choose_tiles(report: &Report) -> Vec<&ElementReport> {
+    let mut v: Vec<(usize, &ElementReport)> = report
+        .elements
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| {
+            e.verdict == "fail"
+                || report
+                    .clusters
+                    .iter()
+                    .any(|c| c.element.as_deref() == Some(e.global_id.as_str()))
+        })
+        .collect();
+    let worst = |e: &ElementReport| {
+        if e.abs_mm.max.is_finite() {
+            e.abs_mm.max
+        } else {
+            0.0
+        }
+    };
+    v.sort_by(|a, b| worst(b.1).total_cmp(&worst(a.1)).then(a.0.cmp(&b.0)));
+    v.into_iter().take(MAX_TILES).map(|(_, e)| e).collect()
+}
+
+/// Splits `area` into `n` cells with `gap` between them, choosing the column count whose
+/// cells come closest to 2:1 (walls are long and low).
+fn grid(area: Rect, n: usize, gap: i64) -> Vec<Rect> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let n = n as i64;
+    let mut best = (1, f64::INFINITY);
+    for cols in 1..=n {
+        let rows = (n + cols - 1) / cols;
+        let cw = (area.w - gap * (cols - 1)) as f64 / cols as f64;
+        let ch = (area.h - gap * (rows - 1)) as f64 / rows as f64;
+        if cw <= 0.0 || ch <= 0.0 {
+            continue;
+        }
+        let score = ((cw / ch) / 2.0).ln().abs();
+        if score < best.1 {
+            best = (cols, score);
+        }
+    }
+    let cols = best.0;
+    let rows = (n + cols - 1) / cols;
+    let cw = ((area.w - gap * (cols - 1)) / cols).max(1);
+    let ch = ((area.h - gap * (rows - 1)) / rows).max(1);
+    (0..n)
+        .map(|i| Rect {
+            x: area.x + (i % cols) * (cw + gap),
+            y: area.y + (i / cols) * (ch + gap),
+            w: cw,
+            h: ch,
+        })
+        .collect()
+}
+
+/// Frame, two title lines and the element silhouette of one tile.
+fn draw_tile_frame<'a>(
+    c: &mut Canvas,
+    model: &Model,
+    er: &'a ElementReport,
+    element: Option<usize>,
+    cell: Rect,
+    m: &Metrics,
+) -> Tile<'a> {
+    c.stroke_rect(cell.x, cell.y, cell.w, cell.h, FRAME);
+    let who = if er.name.is_empty() {
+        &er.global_id
+    } else {
+        &er.name
+    };
+    let tx = cell.x + m.margin / 2;
+    let tw = cell.w - m.margin;
+    let l1 = fit_text(&format!("{} {}", er.class, who), tw, m);
+    let l2 = fit_text(
+        &format!(
+            "{} max {} mm, tol {} mm",
+            er.verdict.to_ascii_uppercase(),
+            fmt_signed_mm(er.signed_mm.max),
+            fmt_mm(er.tolerance_mm)
+        ),
+        tw,
+        m,
+    );
+    c.text(tx, cell.y + m.margin / 2, &l1, m.scale, INK);
+    let verdict_colour = if er.verdict == "fail" {
+        colour::RED
+    } else {
+        INK
+    };
+    c.text(
+        tx,
+        cell.y + m.margin / 2 + m.line,
+        &l2,
+        m.scale,
+        verdict_colour,
+    );
+    let content = inset(cell, m.margin / 2, m.margin / 2 + 2 * m.line);
+    let Some(e) = element else {
+        no_data(c, content, "not in model", m);
+        return Tile {
+            report: er,
+            element,
+            proj: Projection::Plan,
+            content,
+            view: View::fit(0.0, 1.0, 0.0, 1.0, content),
+        };
+    };
+    let mesh = &model.elements[e].mesh;
+    let proj = element_projection(mesh);
+    let (mut a0, mut a1, mut b0, mut b1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for t in &mesh.triangles {
+        for &i in t {
+            let (a, b) = proj.project(mesh.vertices[i as usize]);
+            a0 = a0.min(a);
+            a1 = a1.max(a);
+            b0 = b0.min(b);
+            b1 = b1.max(b);
+        }
+    }
+    let pad = 0.04 * (a1 - a0).max(b1 - b0).max(0.0);
+    let view = View::fit(a0 - pad, a1 + pad, b0 - pad, b1 + pad, content);
+    let mut sil = LabelMap::new(content);
+    sil.paint_mesh(mesh, proj, &view, 0);
+    paint_labels(c, &sil, [236, 236, 236], None);
+    Tile {
+        report: er,
+        element,
+        proj,
+        content,
+        view,
+    }
+}
+
+/// `r` shrunk by `side` left, right and bottom and by `top` at the top.
+fn inset(r: Rect, side: i64, top: i64) -> Rect {
+    Rect {
+        x: r.x + side,
+        y: r.y + top,
+        w: (r.w - 2 * side).max(1),
+        h: (r.h - top - side).max(1),
+    }
+}
+
+/// Bounding box of the finite points.
+fn points_bbox(results: &[PointResult]) -> Aabb {
+    let mut b = Aabb::empty();
+    for r in results {
+        if r.point.iter().all(|v| v.is_finite()) {
+            b.grow(r.point);
+        }
+    }
+    b
+}
+
+/// A top-down view of `b` (with 3 % padding) fitted into `r`.
+pub(crate) fn fit_bounds(b: &Aabb, r: Rect) -> View {
+    if b.is_empty() {
+        return View::fit(0.0, 1.0, 0.0, 1.0, r);
+    }
+    let pad = 0.03 * (b.max[0] - b.min[0]).max(b.max[1] - b.min[1]);
+    View::fit(
+        b.min[0] - pad,
+        b.max[0] + pad,
+        b.min[1] - pad,
+        b.max[1] + pad,
+        r,
+    )
+}
+
+/// Fills labelled pixels with `fill` and, when given, their borders with `edge`.
+fn paint_labels(c: &mut Canvas, map: &LabelMap, fill: Rgb, edge: Option<Rgb>) {
+    let r = map.rect;
+    for y in r.y..r.y + r.h {
+        for x in r.x..r.x + r.w {
+            if map.get(x, y) != super::raster::NONE {
+                let border = edge.is_some() && map.is_border(x, y);
+                c.set(x, y, if border { edge.unwrap_or(fill) } else { fill });
+            }
+        }
+    }
+}
+
+/// Paints the border pixels of `map` in `edge`.
+fn outline(c: &mut Canvas, map: &LabelMap, edge: Rgb) {
+    let r = map.rect;
+    for y in r.y..r.y + r.h {
+        for x in r.x..r.x + r.w {
+            if map.is_border(x, y) {
+                c.set(x, y, edge);
+            }
+        }
+    }
+}
+
+/// Grows drawn pixels one step into empty neighbours (the largest neighbour key wins), so
+/// sparse points read as areas. Reads the original keys only.
+fn dilate(key: &[f64], w: i64, h: i64) -> Vec<f64> {
+    let mut out = key.to_vec();
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y * w + x) as usize;
+            if key[i] != EMPTY {
+                continue;
+            }
+            let mut best = EMPTY;
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx >= 0 && ny >= 0 && nx < w && ny < h {
+                        let k = key[(ny * w + nx) as usize];
+                        if k > best {
+                            best = k;
+                        }
+                    }
+                }
+            }
+            out[i] = best;
+        }
+    }
+    out
+}
+
+/// A numbered cluster circle at continuous pixel (`x`, `y`) of radius `r_px` (at least 6 px).
+pub(crate) fn marker(c: &mut Canvas, x: f64, y: f64, r_px: f64, label: &str, m: &Metrics) {
+    if !(x.is_finite() && y.is_finite()) {
+        return;
+    }
+    let r = if r_px.is_finite() {
+        r_px.clamp(6.0, 4096.0)
+    } else {
+        6.0
+    };
+    let (cx, cy) = (x.floor() as i64, y.floor() as i64);
+    let ri = r.round() as i64;
+    c.circle(cx, cy, ri, m.scale as i64, MARKER);
+    let off = (ri as f64 * std::f64::consts::FRAC_1_SQRT_2).round() as i64 + m.scale as i64;
+    c.label(
+        cx + off,
+        cy - off - (7 * m.scale) as i64,
+        label,
+        m.scale,
+        [255, 255, 255],
+        MARKER,
+    );
+}
+
+/// The colour bar with its four labelled segments, then the clutter swatch, the scale bar
+/// and the sign note, in a row from (`x`, `y`).
+fn legend(c: &mut Canvas, x: i64, y: i64, t_m: f64, clutter: bool, px_per_m: f64, m: &Metrics) {
+    let t = t_m * 1000.0;
+    let mut cx = c.text(x, y, "|dev|", m.scale, INK) + m.margin;
+    let seg = m.chars(10);
+    let bar_h = (7 * m.scale) as i64 + 2;
+    let labels = [
+        format!("≤ {} mm", fmt_mm(t)),
+        format!("≤ {} mm", fmt_mm(2.0 * t)),
+        format!("{}-{} mm", fmt_mm(2.0 * t), fmt_mm(4.0 * t)),
+        format!("≥ {} mm", fmt_mm(4.0 * t)),
+    ];
+    for (k, label) in labels.iter().enumerate() {
+        for dx in 0..seg {
+            let col = match k {
+                0 => colour::GREEN,
+                1 => colour::YELLOW,
+                2 => colour::ramp(dx as f64 / (seg - 1).max(1) as f64),
+                _ => colour::RED,
+            };
+            c.fill_rect(cx + dx, y, 1, bar_h, col);
+        }
+        let lw = m.chars(label.chars().count());
+        c.text(cx + (seg - lw) / 2, y + bar_h + 3, label, m.scale, INK);
+        cx += seg;
+    }
+    c.stroke_rect(cx - 4 * seg, y, 4 * seg, bar_h, INK);
+    cx += m.margin * 3;
+    if clutter {
+        cx = swatch(c, cx, y, colour::CLUTTER, "no element", m);
+    }
+    scale_bar(c, cx, y + bar_h / 2, px_per_m, 75.0 * m.scale as f64, m);
+    c.text(
+        cx,
+        y + bar_h + 3,
+        "+ protrusion, - depression",
+        m.scale,
+        INK,
+    );
+}
