@@ -221,3 +221,42 @@ fn bad_files_on_disk() {
     std::fs::write(&png, b"\x89PNG\r\n\x1a\n....").unwrap();
     assert_eq!(ifc::load(&png).unwrap_err().kind, IfcErrorKind::NotStep);
 }
+
+/// Prints the best of three load times per shared file (no assertion: run with `--release
+/// -- --nocapture load_times` for the numbers in docs/ifc.md).
+#[test]
+fn load_times() {
+    let mut files: Vec<PathBuf> = Vec::new();
+    for dir in [shared_ifc(""), shared_ifc("geometry-cases")] {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "ifc"))
+            .collect();
+        v.sort();
+        files.extend(v);
+    }
+    println!(
+        "{:<34} {:>9} {:>9} {:>10} {:>9}",
+        "file", "bytes", "elements", "triangles", "best ms"
+    );
+    for f in files {
+        let bytes = std::fs::read(&f).unwrap();
+        let mut best = f64::INFINITY;
+        let mut model = None;
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            model = Some(ifc::load_bytes(&bytes, &f.display().to_string()).unwrap());
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let m = model.unwrap();
+        println!(
+            "{:<34} {:>9} {:>9} {:>10} {:>9.1}",
+            f.file_name().unwrap().to_string_lossy(),
+            bytes.len(),
+            m.elements.len(),
+            m.triangle_count(),
+            best
+        );
+    }
+}

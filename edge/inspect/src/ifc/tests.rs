@@ -422,3 +422,33 @@ fn near_coincident_vertices_weld() {
     assert_eq!(c.mesh.vertices.len(), 9);
     assert!(!c.closed);
 }
+
+mod props {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        /// Any single changed byte gives a model or an error, never a panic.
+        #[test]
+        fn one_changed_byte_never_panics(at in 0usize..4000, b in any::<u8>()) {
+            let mut bytes = house(MILLI).into_bytes();
+            let at = at % bytes.len();
+            bytes[at] = b;
+            let _ = load_bytes_with_report(&bytes, "flip.ifc");
+        }
+
+        /// A welded cube anywhere in a site frame stays one closed unit solid.
+        #[test]
+        fn cube_anywhere_is_closed_unit_volume(
+            x in -1e6f64..1e6, y in -1e6f64..1e6, z in -1e3f64..1e3, inward in any::<bool>()
+        ) {
+            let c = convert(&[cube_mesh([x, y, z], inward)]).unwrap();
+            prop_assert!(c.closed);
+            prop_assert_eq!(c.mesh.vertices.len(), 8);
+            prop_assert!((signed_volume(&c.mesh) - 1.0).abs() < 1e-6);
+            prop_assert_eq!(c.shells_flipped, usize::from(inward));
+        }
+    }
+}
