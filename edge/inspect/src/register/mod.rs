@@ -167,11 +167,13 @@ pub struct IcpResult {
     pub transform: Transform,
     /// Iterations run.
     pub iterations: usize,
-    /// RMS point-to-plane distance of the inliers before, metres.
+    /// RMS point-to-plane distance of the inliers before, metres. Inliers are the sampled
+    /// points with a correspondence within `max_correspondence_m` that the robust rule keeps
+    /// (weight > 0: not trimmed, not beyond the Tukey cut-off).
     pub rms_before_m: f64,
     /// RMS point-to-plane distance of the inliers after, metres.
     pub rms_after_m: f64,
-    /// Share of the used points that had a correspondence at the end.
+    /// Share of the used points that were inliers at the end.
     pub inlier_fraction: f64,
     /// True when the update fell below `convergence_m`.
     pub converged: bool,

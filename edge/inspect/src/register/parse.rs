@@ -11,7 +11,8 @@
 //!
 //! * `#` starts a comment that runs to the end of the line; blank lines are skipped; a
 //!   leading UTF-8 byte-order mark and `\r\n` line ends are accepted.
-//! * The first data line may be a header: its first field is `name` (any case); it is skipped.
+//! * The first data line may be a header: it starts with the word `name` (any case); it is
+//!   skipped.
 //! * Fields are trimmed. The name is non-empty, unique (case-sensitive) and contains no comma.
 //!   The six numbers are finite decimal `f64` in metres (`1e-3` accepted).
 //! * At least three markers, else `too_few_control_points`.
@@ -44,7 +45,8 @@ pub fn parse_control_points(text: &str, file: &str) -> Result<Vec<ControlPair>, 
         }
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         let is_first = std::mem::replace(&mut first_data_line, false);
-        if is_first && fields[0].eq_ignore_ascii_case("name") {
+        let first_word = fields[0].split_whitespace().next().unwrap_or("");
+        if is_first && first_word.eq_ignore_ascii_case("name") {
             continue;
         }
         let err = |code: &'static str, what: String| RegisterError {

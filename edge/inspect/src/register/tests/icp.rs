@@ -277,3 +277,58 @@ fn starting_at_the_answer_converges_at_once() {
     assert!(r.converged && r.iterations <= 2, "{r:?}");
     assert!(r.rms_before_m < 1e-9);
 }
+
+#[test]
+fn accuracy_and_time_on_a_million_point_scan() {
+    // Prints its numbers (run with --release --nocapture to measure); asserts the accuracy.
+    let scene = room();
+    let pts = scan_of(&scene, 1_000_000, 0.002, 12);
+    let o = IcpOptions {
+        max_correspondence_m: 0.3,
+        max_iterations: 60,
+        ..IcpOptions::default()
+    };
+    let start = std::time::Instant::now();
+    let r = icp_point_to_plane(&pts, &scene, &Transform::identity(), &o).unwrap();
+    let secs = start.elapsed().as_secs_f64();
+    let (deg, t_m, d_m) = errors(&r, &pts);
+    eprintln!(
+        "icp: {} scan points, {} used, {} iterations, converged {}, {:.3} s; \
+         error {:.5}° / {:.4} mm translation / {:.4} mm max displacement; \
+         rms {:.3} → {:.3} mm, inliers {:.3}, condition {:.1}",
+        pts.len(),
+        r.points_used,
+        r.iterations,
+        r.converged,
+        secs,
+        deg,
+        t_m * 1e3,
+        d_m * 1e3,
+        r.rms_before_m * 1e3,
+        r.rms_after_m * 1e3,
+        r.inlier_fraction,
+        r.condition_number
+    );
+    assert!(d_m < 5e-4 && r.converged && !r.degenerate, "{r:?}");
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(8))]
+    #[test]
+    fn small_random_misalignments_are_recovered(
+        axis in proptest::array::uniform3(-1.0f64..1.0),
+        deg in -1.5f64..1.5,
+        shift in proptest::array::uniform3(-0.02f64..0.02),
+        seed in 0u64..1000,
+    ) {
+        proptest::prop_assume!(norm(axis) > 1e-3);
+        let scene = room();
+        let t = Transform::from_axis_angle(axis, deg.to_radians(), shift);
+        let mut rng = Rng::new(seed);
+        let inv = t.inverse();
+        let pts: Vec<V3> = scene.sample(4_000, &mut rng).into_iter().map(|p| inv.apply(p)).collect();
+        let r = icp_point_to_plane(&pts, &scene, &Transform::identity(), &opts()).unwrap();
+        proptest::prop_assert!(r.transform.max_displacement_m(&t, &pts) < 1e-5, "{:?}", r);
+        proptest::prop_assert!(r.converged && !r.degenerate);
+    }
+}

@@ -167,3 +167,16 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn a_header_written_with_spaces_is_still_a_header() {
+    let text = format!("NAME  scan_x scan_y scan_z design_x design_y design_z\n{THREE}");
+    assert_eq!(parse_control_points(&text, "pts.csv").unwrap().len(), 3);
+    // …but a name-like first field of a different word is data, and must then be well formed.
+    check_err(
+        &format!("names x y z\n{THREE}"),
+        "wrong_field_count",
+        "pts.csv:1: expected 7 comma-separated fields (name, scan_x, scan_y, scan_z, design_x, \
+         design_y, design_z), found 1",
+    );
+}
