@@ -60,9 +60,9 @@ impl Canvas {
     /// Blends `c` over one pixel with opacity `alpha` (0..1).
     pub fn blend(&mut self, x: i64, y: i64, c: Rgb, alpha: f64) {
         if let Some(i) = self.index(x, y) {
-            for k in 0..3 {
-                let old = self.px[i + k] as f64;
-                self.px[i + k] = (old + (c[k] as f64 - old) * alpha).round() as u8;
+            for (dst, &src) in self.px[i..i + 3].iter_mut().zip(&c) {
+                let old = *dst as f64;
+                *dst = (old + (src as f64 - old) * alpha).round() as u8;
             }
         }
     }
@@ -112,10 +112,12 @@ impl Canvas {
         let s = scale.max(1) as i64;
         let mut cx = x;
         for ch in text.chars() {
+            let drop = font::drop_rows(ch) as i64;
             for row in 0..font::GLYPH_H {
                 for col in 0..font::GLYPH_W {
                     if font::pixel(ch, col, row) {
-                        self.fill_rect(cx + col as i64 * s, y + row as i64 * s, s, s, c);
+                        let py = y + (row as i64 + drop) * s;
+                        self.fill_rect(cx + col as i64 * s, py, s, s, c);
                     }
                 }
             }

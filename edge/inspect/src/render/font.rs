@@ -1,6 +1,6 @@
 //! A 5×7 pixel font of our own for ASCII 32..126 and a few legend signs (`≤ ≥ ² ± °`).
 //! Each glyph sits in a 6×8 cell (one column and one row of spacing); [`glyph`] maps any
-//! other character to `?`.
+//! other character to `?`. The descenders `g j p q y` are drawn one row low ([`drop_rows`]).
 
 /// Glyph width, pixels (before scaling).
 pub(crate) const GLYPH_W: u32 = 5;
@@ -22,6 +22,12 @@ pub(crate) fn glyph(c: char) -> [u8; 7] {
         .find(|(e, _)| *e == c)
         .map(|(_, g)| *g)
         .unwrap_or(ASCII[('?' as u32 - 32) as usize])
+}
+
+/// Rows `c` is drawn below the others: the descenders `g j p q y` drop one row into the
+/// spacing row, so their bowls sit on the x-height like the other lower-case letters.
+pub(crate) fn drop_rows(c: char) -> u32 {
+    u32::from(matches!(c, 'g' | 'j' | 'p' | 'q' | 'y'))
 }
 
 /// True when pixel (`col`, `row`) of `c`'s glyph is set (0-based, from the top left).
@@ -283,10 +289,10 @@ pub(crate) const ASCII: [[u8; 7]; 95] = [
         0b00000, 0b00000, 0b01110, 0b10001, 0b10001, 0b10001, 0b01110,
     ], // 'o'
     [
-        0b00000, 0b00000, 0b11110, 0b10001, 0b11110, 0b10000, 0b10000,
+        0b00000, 0b11110, 0b10001, 0b10001, 0b11110, 0b10000, 0b10000,
     ], // 'p'
     [
-        0b00000, 0b00000, 0b01101, 0b10011, 0b01111, 0b00001, 0b00001,
+        0b00000, 0b01111, 0b10001, 0b10001, 0b01111, 0b00001, 0b00001,
     ], // 'q'
     [
         0b00000, 0b00000, 0b10110, 0b11001, 0b10000, 0b10000, 0b10000,
@@ -310,7 +316,7 @@ pub(crate) const ASCII: [[u8; 7]; 95] = [
         0b00000, 0b00000, 0b10001, 0b01010, 0b00100, 0b01010, 0b10001,
     ], // 'x'
     [
-        0b00000, 0b00000, 0b10001, 0b10001, 0b01111, 0b00001, 0b01110,
+        0b00000, 0b10001, 0b10001, 0b10001, 0b01111, 0b00001, 0b01110,
     ], // 'y'
     [
         0b00000, 0b00000, 0b11111, 0b00010, 0b00100, 0b01000, 0b11111,

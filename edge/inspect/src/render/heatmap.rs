@@ -9,6 +9,7 @@ use super::{side_px, threshold_m, RenderOptions};
 use crate::geom::Aabb;
 use crate::model::Model;
 use crate::report::{ElementReport, PointResult, Report};
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 
 /// Pixel key outside every drawing area.
@@ -153,44 +154,70 @@ pub(crate) fn draw(
             tile_of[e] = k as u8;
         }
     }
-    let mut finite_points = 0usize;
-    for r in results {
-        let p = r.point;
-        if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite() && r.signed_m.is_finite()) {
-            continue;
-        }
-        finite_points += 1;
-        let elem = r
-            .element
-            .map(|e| e as usize)
-            .filter(|&e| e < model.elements.len());
-        let k = if has_model && elem.is_none() {
-            CLUTTER
-        } else {
-            r.signed_m.abs()
-        };
-        let (x, y) = plan_view.pixel(p[0], p[1]);
-        if plan_content.contains(x, y) {
-            let i = (y * wi + x) as usize;
-            if k > key[i] {
-                key[i] = k;
+    let n_elements = model.elements.len();
+    let splat = |chunk: &[PointResult], key: &mut [f64]| -> usize {
+        let mut finite = 0usize;
+        for r in chunk {
+            let p = r.point;
+            if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite() && r.signed_m.is_finite())
+            {
+                continue;
             }
-        }
-        if let Some(e) = elem {
-            let ti = tile_of[e];
-            if ti != u8::MAX {
-                let t = &tiles[ti as usize];
-                let (a, b) = t.proj.project(p);
-                let (x, y) = t.view.pixel(a, b);
-                if t.content.contains(x, y) {
-                    let i = (y * wi + x) as usize;
-                    if k > key[i] {
-                        key[i] = k;
+            finite += 1;
+            let elem = r.element.map(|e| e as usize).filter(|&e| e < n_elements);
+            let k = if has_model && elem.is_none() {
+                CLUTTER
+            } else {
+                r.signed_m.abs()
+            };
+            let (x, y) = plan_view.pixel(p[0], p[1]);
+            if plan_content.contains(x, y) {
+                let i = (y * wi + x) as usize;
+                if k > key[i] {
+                    key[i] = k;
+                }
+            }
+            if let Some(e) = elem {
+                let ti = tile_of[e];
+                if ti != u8::MAX {
+                    let t = &tiles[ti as usize];
+                    let (a, b) = t.proj.project(p);
+                    let (x, y) = t.view.pixel(a, b);
+                    if t.content.contains(x, y) {
+                        let i = (y * wi + x) as usize;
+                        if k > key[i] {
+                            key[i] = k;
+                        }
                     }
                 }
             }
         }
-    }
+        finite
+    };
+    // Chunks in parallel, each into its own buffer, merged by per-pixel maximum: the result
+    // does not depend on how the work was split (colours depend on the key only).
+    let chunk = (results.len() / rayon::current_num_threads().max(1)).max(1 << 18);
+    let (key, finite_points) = if results.len() <= chunk {
+        let n = splat(results, &mut key);
+        (key, n)
+    } else {
+        results
+            .par_chunks(chunk)
+            .map(|c| {
+                let mut k = key.clone();
+                let n = splat(c, &mut k);
+                (k, n)
+            })
+            .reduce_with(|(mut a, na), (b, nb)| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    if *y > *x {
+                        *x = *y;
+                    }
+                }
+                (a, na + nb)
+            })
+            .unwrap_or((key, 0))
+    };
     let key = dilate(&key, wi, hi);
     let mut any_clutter = false;
     for (i, &k) in key.iter().enumerate() {

@@ -206,9 +206,10 @@ pub(crate) fn draw(model: &Model, report: &Report, opts: &RenderOptions) -> Canv
             None => "no element".to_string(),
         };
         let line = format!(
-            "{}: {} mm, {:.3} m², {} - at ({:.2}, {:.2}, {:.2}) m",
+            "{}: median {} mm (peak {}), {:.3} m², {} - at ({:.2}, {:.2}, {:.2}) m",
             n + 1,
             fmt_signed_mm(cl.median_mm),
+            fmt_signed_mm(cl.peak_mm),
             cl.area_m2,
             who,
             cl.centroid[0],

@@ -66,7 +66,7 @@ impl View {
 
     /// Continuous pixel coordinates of world (`a`, `b`).
     #[inline]
-    pub fn to_px(&self, a: f64, b: f64) -> (f64, f64) {
+    pub fn to_px(self, a: f64, b: f64) -> (f64, f64) {
         (
             self.x0 + (a - self.a0) * self.px_per_m,
             self.y0 + (self.b1 - b) * self.px_per_m,
@@ -75,7 +75,7 @@ impl View {
 
     /// The pixel holding world (`a`, `b`).
     #[inline]
-    pub fn pixel(&self, a: f64, b: f64) -> (i64, i64) {
+    pub fn pixel(self, a: f64, b: f64) -> (i64, i64) {
         let (x, y) = self.to_px(a, b);
         (x.floor() as i64, y.floor() as i64)
     }

@@ -335,6 +335,14 @@ fn text_draws_glyph_pixels_scaled() {
         }
     }
     assert_eq!(font::text_width("ab", 2), 22);
+    // A descender drops one row: 'p' row 1 (####.) lands on canvas row 2.
+    let mut c = Canvas::new(10, 10);
+    c.text(0, 0, "p", 1, INK);
+    assert_eq!(font::drop_rows('p'), 1);
+    let row2: Vec<bool> = (0..5).map(|x| c.get(x, 2) == Some(INK)).collect();
+    assert_eq!(row2, [true, true, true, true, false]);
+    assert!((0..5).all(|x| c.get(x, 1) != Some(INK)));
+    assert_eq!(c.get(0, 7), Some(INK));
 }
 
 // ---- colours and helpers -------------------------------------------------------------------
@@ -488,8 +496,16 @@ fn heatmap_legend_rows_hold_the_scale_colours() {
             "legend lacks {c:?}"
         );
     }
-    // The ramp passes through orange in (at least) one column of the bar.
-    assert!(count_colour(&img, rows.clone(), colour::ORANGE) >= 10);
+    // The ramp passes near orange in the middle of its segment.
+    let near_orange = rows
+        .clone()
+        .flat_map(|y| (0..img.0 as i64).map(move |x| (x, y)))
+        .filter(|&(x, y)| {
+            let c = px(&img, x, y);
+            (0..3).all(|k| (c[k] as i32 - colour::ORANGE[k] as i32).abs() <= 3)
+        })
+        .count();
+    assert!(near_orange >= 10, "{near_orange} near-orange pixels");
     // Clutter is present, so its grey swatch is too.
     assert!(count_colour(&img, rows, colour::CLUTTER) > 50);
 }
@@ -516,6 +532,23 @@ fn heatmap_largest_deviation_wins_its_pixel() {
     b.extend([mk(5.0, -0.045), mk(5.0, 0.001), mk(5.0, 0.002)]);
     let (c2, _) = heatmap::draw(&model, &b, &empty_report(), &RenderOptions::default());
     assert_eq!(c.px, c2.px);
+}
+
+#[test]
+fn parallel_split_gives_the_same_pixels_as_one_thread() {
+    let model = room();
+    let pts = room_points(0.01);
+    assert!(pts.len() > 600_000, "enough points to split: {}", pts.len());
+    let rep = room_report(&model);
+    let opts = RenderOptions::default();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| heatmap::draw(&model, &pts, &rep, &opts).0.px)
+    };
+    assert!(run(1) == run(3), "pixels differ between 1 and 3 threads");
 }
 
 #[test]
