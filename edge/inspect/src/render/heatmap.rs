@@ -133,9 +133,13 @@ pub(crate) fn draw(
     let mut tiles = Vec::new();
     if let Some(area) = tiles_area {
         let cells = grid(area, chosen.len(), m.margin / 2);
-        for (er, cell) in chosen.iter().zip(cells) {
-            let element = by_id.get(er.global_id.as_str()).copied();
-            tiles.push(draw_tile_frame(&mut c, model, er, element, cell, &m));
+        let elements: Vec<Option<usize>> = chosen
+            .iter()
+            .map(|er| by_id.get(er.global_id.as_str()).copied())
+            .collect();
+        let projs = facing_projections(model, results, &elements);
+        for (((er, cell), element), proj) in chosen.iter().zip(cells).zip(elements).zip(projs) {
+            tiles.push(draw_tile_frame(&mut c, model, er, element, proj, cell, &m));
         }
     }
 
@@ -372,6 +376,7 @@ fn draw_tile_frame<'a>(
     model: &Model,
     er: &'a ElementReport,
     element: Option<usize>,
+    proj: Projection,
     cell: Rect,
     m: &Metrics,
 ) -> Tile<'a> {
@@ -419,7 +424,6 @@ fn draw_tile_frame<'a>(
         };
     };
     let mesh = &model.elements[e].mesh;
-    let proj = element_projection(mesh);
     let (mut a0, mut a1, mut b0, mut b1) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
@@ -447,6 +451,56 @@ fn draw_tile_frame<'a>(
         content,
         view,
     }
+}
+
+/// The elevation projection of each element, seen from the side its points lie on (the
+/// scanned face: a wall scanned from inside the room reads as the inspector standing there
+/// sees it, left to right). Without points the canonical `u` of [`element_projection`] stays.
+fn facing_projections(
+    model: &Model,
+    results: &[PointResult],
+    elements: &[Option<usize>],
+) -> Vec<Projection> {
+    let mut projs: Vec<Projection> = elements
+        .iter()
+        .map(|e| match e {
+            Some(i) => element_projection(&model.elements[*i].mesh),
+            None => Projection::Plan,
+        })
+        .collect();
+    let mut slot = vec![usize::MAX; model.elements.len()];
+    let mut centre = vec![[0.0; 3]; elements.len()];
+    for (k, e) in elements.iter().enumerate() {
+        if let Some(i) = *e {
+            slot[i] = k;
+            centre[k] = model.elements[i].bbox().center();
+        }
+    }
+    // Signed offset of the points along the viewer-side normal v = (u_y, -u_x, 0).
+    let mut side = vec![0.0f64; elements.len()];
+    for r in results {
+        let Some(i) = r.element.map(|e| e as usize).filter(|&e| e < slot.len()) else {
+            continue;
+        };
+        let k = slot[i];
+        if k == usize::MAX {
+            continue;
+        }
+        if let Projection::Elevation { u } = projs[k] {
+            let d = (r.point[0] - centre[k][0]) * u[1] - (r.point[1] - centre[k][1]) * u[0];
+            if d.is_finite() {
+                side[k] += d;
+            }
+        }
+    }
+    for (p, s) in projs.iter_mut().zip(&side) {
+        if let Projection::Elevation { u } = p {
+            if *s < 0.0 {
+                *u = [-u[0], -u[1], 0.0];
+            }
+        }
+    }
+    projs
 }
 
 /// `r` shrunk by `side` left, right and bottom and by `top` at the top.

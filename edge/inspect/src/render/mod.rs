@@ -15,7 +15,8 @@
 //! | `font.rs` | the glyph table |
 //!
 //! Conventions: plan views are top-down orthographic, world X right and Y up (image v down);
-//! elevation tiles put `u` along the element horizontally and `z` up. Non-finite coordinates or
+//! elevation tiles put `u` along the element horizontally and `z` up, seen from the side its
+//! points lie on (so a wall scanned from inside reads left to right as seen from inside). Non-finite coordinates or
 //! deviations are skipped, a non-positive or non-finite threshold falls back to 10 mm (the
 //! title states the threshold used), and `max_side_px` is clamped to 160..=16384.
 

@@ -467,6 +467,13 @@ fn heatmap_known_point_lands_at_its_pixel_with_its_colour() {
         .iter()
         .find(|t| t.0 == model.elements[0].global_id)
         .expect("south wall tile");
+    // Seen from inside the room (the scanned side): looking towards -y, +x runs to the left.
+    assert_eq!(
+        *proj,
+        Projection::Elevation {
+            u: [-1.0, 0.0, 0.0]
+        }
+    );
     let (a, b) = proj.project([2.0, 0.2, 1.5]);
     let (tx, ty) = view.pixel(a, b);
     assert!(content.contains(tx, ty));
