@@ -8,6 +8,7 @@
 //! | file | what |
 //! |---|---|
 //! | `heatmap.rs` | plan of all points by deviation class, elevation tiles of the worst elements, legend |
+//! | `tiles.rs` | the heatmap's elevation tiles: choice, grid, frames, viewing side |
 //! | `plan.rs` | design footprints filled by verdict, outlines, numbered cluster circles, legend |
 //! | `colour.rs` | the colour scale (by \|deviation\|; the sign is in the labels) |
 //! | `raster.rs` | world → pixel views, triangle rasterisation, label maps, element planes |
@@ -28,6 +29,7 @@ mod plan;
 mod raster;
 #[cfg(test)]
 mod tests;
+mod tiles;
 
 use crate::model::Model;
 use crate::report::{PointResult, Report};
