@@ -8,6 +8,7 @@
 //! | file | what |
 //! |---|---|
 //! | `heatmap.rs` | plan of all points by deviation class, elevation tiles of the worst elements, legend |
+//! | `tiles.rs` | the heatmap's elevation tiles: choice, grid, frames, viewing side |
 //! | `plan.rs` | design footprints filled by verdict, outlines, numbered cluster circles, legend |
 //! | `colour.rs` | the colour scale (by \|deviation\|; the sign is in the labels) |
 //! | `raster.rs` | world → pixel views, triangle rasterisation, label maps, element planes |
@@ -15,7 +16,8 @@
 //! | `font.rs` | the glyph table |
 //!
 //! Conventions: plan views are top-down orthographic, world X right and Y up (image v down);
-//! elevation tiles put `u` along the element horizontally and `z` up. Non-finite coordinates or
+//! elevation tiles put `u` along the element horizontally and `z` up, seen from the side its
+//! points lie on (so a wall scanned from inside reads left to right as seen from inside). Non-finite coordinates or
 //! deviations are skipped, a non-positive or non-finite threshold falls back to 10 mm (the
 //! title states the threshold used), and `max_side_px` is clamped to 160..=16384.
 
@@ -27,6 +29,7 @@ mod plan;
 mod raster;
 #[cfg(test)]
 mod tests;
+mod tiles;
 
 use crate::model::Model;
 use crate::report::{PointResult, Report};
