@@ -16,6 +16,9 @@ rustc --version
 step "services the tests use (moto S3+SQS, Mosquitto) on 127.0.0.1: install and start if missing"
 bash infra/services.sh start
 
+step "python tools: the IFC oracle (ifcopenshell) and the benchmark peers (scipy, Open3D)"
+bash infra/python-tools.sh
+
 step "format"
 cargo fmt --all -- --check
 

@@ -15,6 +15,7 @@
 //! | [`register`] | control-point fit (Kabsch / Umeyama) and ICP point-to-plane refinement |
 //! | [`report`] | per-element statistics, coverage, verdicts, anomaly clusters, `report.json` |
 //! | [`render`] | `heatmap.png` and the top-down plan PNG |
+//! | [`pipeline`] | one inspection end to end: files in, report and images out, stages timed |
 //! | [`sim`] | scan simulator (sensor stations, occlusion, noise, injected defects) |
 #![forbid(unsafe_code)]
 
@@ -23,6 +24,7 @@ pub mod distance;
 pub mod geom;
 pub mod ifc;
 pub mod model;
+pub mod pipeline;
 pub mod register;
 pub mod render;
 pub mod report;

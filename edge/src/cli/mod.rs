@@ -1,6 +1,7 @@
 //! Command-line definitions (clap derive) and dispatch.
 
 mod bench;
+mod inspect;
 mod json;
 mod ledger;
 mod push;
@@ -49,6 +50,9 @@ enum Command {
     /// Simulated missions for tests and demos.
     #[command(subcommand)]
     Mission(sync::MissionCommand),
+    /// Scan-vs-BIM inspection: `eds inspect scan --config FILE`, `eds inspect simulate`.
+    #[command(subcommand)]
+    Inspect(inspect::InspectCommand),
 }
 
 /// Runs a parsed command line.
@@ -60,6 +64,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Push(a) => push::run(a),
         Command::Sync(a) => sync::run(a),
         Command::Mission(cmd) => sync::run_mission(cmd),
+        Command::Inspect(cmd) => inspect::run(cmd),
     }
 }
 

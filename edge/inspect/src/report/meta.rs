@@ -66,4 +66,17 @@ pub struct RegistrationReport {
     pub bound_mm: f64,
     /// False when a residual exceeded the bound (deviations must not be trusted).
     pub accepted: bool,
+    /// The scan → design transform applied (`x ↦ scale · R x + t`, R row-major).
+    pub transform: Option<TransformReport>,
+}
+
+/// A similarity transform as written to `report.json`.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct TransformReport {
+    /// Rotation matrix, row-major.
+    pub rotation: [[f64; 3]; 3],
+    /// Translation, metres.
+    pub translation: [f64; 3],
+    /// Scale (1 for rigid).
+    pub scale: f64,
 }

@@ -28,7 +28,7 @@ mod tests;
 
 pub use cluster::{MIN_CLUSTER_AREA_M2, MIN_CORE_SHARE};
 pub use coverage::{CoverageCell, CoverageGrid, MAX_CELLS};
-pub use meta::{ControlPointResidual, IcpReport, Metadata, RegistrationReport};
+pub use meta::{ControlPointResidual, IcpReport, Metadata, RegistrationReport, TransformReport};
 
 use crate::geom::V3;
 use crate::model::Model;
@@ -185,8 +185,12 @@ pub struct ElementReport {
     pub covered_area_m2: f64,
     /// Reported anomaly clusters on this element.
     pub cluster_count: u64,
-    /// `pass`, `fail` or `not_scanned`.
+    /// `pass`, `fail`, `not_scanned`, or `missing` (not scanned although the scanner
+    /// stations would have seen at least half of it: set by the pipeline).
     pub verdict: &'static str,
+    /// Share of the design surface the stations would have seen, percent (pipeline; only for
+    /// elements not scanned, when the stations are known).
+    pub expected_visible_pct: Option<f64>,
 }
 
 /// Summary statistics, mm.
@@ -623,6 +627,7 @@ pub fn try_build_with_coverage(
             covered_area_m2: covered,
             cluster_count: cluster_count[i],
             verdict,
+            expected_visible_pct: None,
         });
     }
 

@@ -103,6 +103,9 @@ pub struct ScanHeader {
     pub declared_points: Option<u64>,
     /// The per-point property or field names, in file order (empty for XYZ).
     pub properties: Vec<String>,
+    /// Scanner positions the file records, in its frame: PLY `comment station X Y Z` lines
+    /// (the simulator writes them), a PCD `VIEWPOINT` other than the default origin.
+    pub stations: Vec<[f64; 3]>,
 }
 
 /// An axis-aligned bounding box.

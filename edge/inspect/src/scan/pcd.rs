@@ -245,11 +245,27 @@ impl PcdDecoder {
             ));
         };
         layout.rgb = None;
+        // VIEWPOINT tx ty tz qw qx qy qz: the sensor pose; the default (origin) says nothing.
+        let mut stations = Vec::new();
+        if let Some((_, v, l)) = get("VIEWPOINT") {
+            let nums: Vec<f64> = v.iter().filter_map(|w| w.parse().ok()).collect();
+            if nums.len() != 7 || nums.iter().any(|c| !c.is_finite()) {
+                return Err(ScanError::malformed(
+                    name,
+                    Position::Line(*l),
+                    format!("expected VIEWPOINT with 7 numbers (tx ty tz qw qx qy qz), found {:?}", v.join(" ")),
+                ));
+            }
+            if nums[..3] != [0.0, 0.0, 0.0] {
+                stations.push([nums[0], nums[1], nums[2]]);
+            }
+        }
         let header = ScanHeader {
             format: Format::Pcd,
             encoding: data,
             declared_points: Some(points),
             properties: names.clone(),
+            stations,
         };
         let decoder = PcdDecoder {
             r,

@@ -71,6 +71,7 @@ impl PlyDecoder {
         let (mut raw, mut text) = (Vec::new(), String::new());
         let (mut offset, mut line) = (0u64, 0u64);
         let mut encoding = None;
+        let mut stations = Vec::new();
         let mut elements: Vec<Element> = Vec::new();
         loop {
             let at = Position::Line(line + 1);
@@ -99,6 +100,13 @@ impl PlyDecoder {
                 ScanError::malformed(name, at, format!("{what}, found {:?}", text.trim()))
             };
             match words.first().copied() {
+                Some("comment") if words.get(1) == Some(&"station") => {
+                    let v: Vec<f64> = words[2..].iter().filter_map(|w| w.parse().ok()).collect();
+                    match v.as_slice() {
+                        [x, y, z] if v.iter().all(|c| c.is_finite()) => stations.push([*x, *y, *z]),
+                        _ => return Err(bad("expected \"comment station X Y Z\" with three finite numbers")),
+                    }
+                }
                 None | Some("comment") | Some("obj_info") => {}
                 Some("format") => {
                     encoding = Some(match words.get(1).copied() {
@@ -209,6 +217,7 @@ impl PlyDecoder {
             encoding,
             declared_points: Some(el.count),
             properties: el.props.iter().map(|p| p.name.clone()).collect(),
+            stations,
         };
         let vals = vec![f64::NAN; el.props.len()];
         let decoder = PlyDecoder {

@@ -22,6 +22,7 @@ impl XyzDecoder {
             encoding: Encoding::Ascii,
             declared_points: None,
             properties: Vec::new(),
+            stations: Vec::new(),
         };
         let d = XyzDecoder {
             r,

@@ -1,0 +1,632 @@
+//! One inspection end to end: design model (or baseline scan) + scan file → registration →
+//! per-point deviation → report, `points.json` and images, each stage timed.
+//!
+//! The caller (the `eds inspect scan` command) turns its TOML into an [`InspectConfig`] and
+//! supplies the timestamp; this module reads the files the configuration names and writes the
+//! outputs into [`OutputConfig::dir`] (each written to a temporary name and renamed, so a
+//! crash never leaves a half-written report beside a previous good one).
+
+use crate::baseline::{BaselineIndex, BaselineOptions};
+use crate::distance::DesignIndex;
+use crate::geom::V3;
+use crate::model::{Filter, Model};
+use crate::register::{self, ControlPair, IcpOptions, Transform};
+use crate::render::{self, RenderOptions};
+use crate::report::{self, IcpReport, Metadata, PointResult, RegistrationReport, Report, ReportOptions, TransformReport};
+use crate::{ifc, scan};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::fmt;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What the scan is compared against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reference {
+    /// The IFC design (`ifc_path`): exact point-to-mesh distance.
+    Ifc,
+    /// A previous scan: change detection (the IFC, when given, only attributes points to elements).
+    Baseline {
+        /// The baseline scan file.
+        path: PathBuf,
+        /// Neighbour search and sign settings.
+        options: BaselineOptions,
+    },
+}
+
+/// Registration settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RegistrationConfig {
+    /// Control-point / fiducial file (scan ↔ design pairs); `None` = the scan is already in
+    /// the design frame.
+    pub control_points: Option<PathBuf>,
+    /// Estimate a scale too (Umeyama) instead of a rigid fit (Kabsch).
+    pub with_scale: bool,
+    /// Refine by ICP point-to-plane against the design (IFC mode only).
+    pub icp: bool,
+    /// ICP settings.
+    pub icp_options: IcpOptions,
+    /// Refuse to report deviations when the registration residual (control-point RMS, or
+    /// ICP RMS after refinement) exceeds this, metres.
+    pub max_residual_m: f64,
+}
+
+impl Default for RegistrationConfig {
+    fn default() -> Self {
+        RegistrationConfig {
+            control_points: None,
+            with_scale: false,
+            icp: false,
+            icp_options: IcpOptions::default(),
+            max_residual_m: 0.002,
+        }
+    }
+}
+
+/// Which outputs to write, and where.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputConfig {
+    /// Output directory (created).
+    pub dir: PathBuf,
+    /// Write `heatmap.png`.
+    pub heatmap: bool,
+    /// Write `plan.png`.
+    pub plan: bool,
+    /// Write `points.json` with at most this many points (0 = do not write it).
+    pub points_json_max: usize,
+    /// Image settings.
+    pub render: RenderOptions,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        OutputConfig {
+            dir: PathBuf::from("out"),
+            heatmap: true,
+            plan: true,
+            points_json_max: 200_000,
+            render: RenderOptions::default(),
+        }
+    }
+}
+
+/// A whole inspection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InspectConfig {
+    /// Design model; required in IFC mode.
+    pub ifc_path: Option<PathBuf>,
+    /// The scan to inspect.
+    pub scan_path: PathBuf,
+    /// Reference mode.
+    pub reference: Reference,
+    /// Part of the model to inspect.
+    pub filter: Filter,
+    /// Registration.
+    pub registration: RegistrationConfig,
+    /// Statistics, tolerances, coverage and clusters.
+    pub report: ReportOptions,
+    /// Points farther than this from every design surface are clutter (not attributed), metres.
+    pub attribution_max_m: f64,
+    /// Outputs.
+    pub output: OutputConfig,
+    /// Sensor serial number for the metadata.
+    pub sensor_serial: String,
+    /// Timestamp for the metadata (RFC 3339), supplied by the caller.
+    pub timestamp: String,
+    /// Software version for the metadata.
+    pub software_version: String,
+    /// Scanner stations in the design frame; empty = the ones the scan file's header records
+    /// (moved by the registration). Used to tell a missing element from an unscanned one.
+    pub stations: Vec<V3>,
+    /// The scanner's range, metres (for what the stations could have seen).
+    pub max_range_m: f64,
+}
+
+/// Why an inspection did not produce a report.
+#[derive(Debug)]
+pub enum InspectError {
+    /// An input could not be read or parsed (names the file and position).
+    Input(String),
+    /// The registration residual is over the bound: no deviations are reported.
+    RegistrationRefused(String),
+    /// Writing an output failed.
+    Output(String),
+}
+
+impl InspectError {
+    /// Machine-readable code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            InspectError::Input(_) => "bad_input",
+            InspectError::RegistrationRefused(_) => "registration_refused",
+            InspectError::Output(_) => "output_failed",
+        }
+    }
+}
+
+impl fmt::Display for InspectError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            InspectError::Input(m) | InspectError::Output(m) => write!(f, "{m}"),
+            InspectError::RegistrationRefused(m) => write!(f, "registration refused: {m}"),
+        }
+    }
+}
+
+impl std::error::Error for InspectError {}
+
+/// Seconds spent per stage.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct Timings {
+    /// IFC parse + meshing.
+    pub load_model_s: f64,
+    /// Scan file read (and baseline read).
+    pub read_scan_s: f64,
+    /// BVH / k-d tree build.
+    pub index_s: f64,
+    /// Control-point fit + ICP + applying the transform.
+    pub registration_s: f64,
+    /// Per-point deviation.
+    pub deviation_s: f64,
+    /// Statistics, coverage, clusters.
+    pub report_s: f64,
+    /// PNGs and JSON files.
+    pub write_s: f64,
+    /// Everything.
+    pub total_s: f64,
+}
+
+/// A finished inspection.
+#[derive(Debug)]
+pub struct Outcome {
+    /// The report as written to `report.json`.
+    pub report: Report,
+    /// Files written, in order.
+    pub written: Vec<PathBuf>,
+    /// Stage timings.
+    pub timings: Timings,
+    /// Points read from the scan.
+    pub scan_points: u64,
+    /// Points with no design surface within the attribution distance.
+    pub unattributed: u64,
+    /// Elements inspected.
+    pub elements: usize,
+    /// Triangles indexed.
+    pub triangles: usize,
+}
+
+/// Reads a whole scan file's coordinates.
+pub fn read_points(path: &Path) -> Result<Vec<V3>, InspectError> {
+    read_scan(path).map(|(p, _)| p)
+}
+
+/// Reads a whole scan file: its coordinates and the scanner stations its header records.
+pub fn read_scan(path: &Path) -> Result<(Vec<V3>, Vec<V3>), InspectError> {
+    let mut reader = scan::open(path).map_err(|e| InspectError::Input(e.to_string()))?;
+    let stations = reader.header().stations.clone();
+    let mut out: Vec<V3> = Vec::with_capacity(reader.header().declared_points.unwrap_or(0).min(200_000_000) as usize);
+    let mut chunk = Vec::with_capacity(65_536);
+    loop {
+        chunk.clear();
+        let n = reader
+            .next_chunk(&mut chunk, 65_536)
+            .map_err(|e| InspectError::Input(e.to_string()))?;
+        if n == 0 {
+            break;
+        }
+        out.extend(chunk.iter().map(|p| [p.x, p.y, p.z]));
+    }
+    Ok((out, stations))
+}
+
+/// Share (0..1) of element `ei`'s design surface that at least one station would see within
+/// `max_range_m`, unobstructed by the design: what an empty element should have shown.
+pub fn expected_visibility(index: &DesignIndex, model: &Model, ei: usize, stations: &[V3], max_range_m: f64) -> f64 {
+    const SAMPLES: f64 = 400.0;
+    let mesh = &model.elements[ei].mesh;
+    let area = mesh.area();
+    if area <= 0.0 || stations.is_empty() {
+        return 0.0;
+    }
+    let (mut seen, mut total) = (0.0, 0.0);
+    for t in 0..mesh.triangles.len() {
+        let a = mesh.triangle_area(t);
+        let n = ((SAMPLES * a / area).round() as usize).max(usize::from(a > 0.0));
+        let [p0, p1, p2] = mesh.triangle(t);
+        let normal = mesh.normal(t);
+        for k in 0..n {
+            // Low-discrepancy points in the triangle (R2 sequence folded into the simplex).
+            let (mut u, mut v) = ((0.5 + k as f64 * 0.754_877_666) % 1.0, (0.5 + k as f64 * 0.569_840_291) % 1.0);
+            if u + v > 1.0 {
+                u = 1.0 - u;
+                v = 1.0 - v;
+            }
+            let q = crate::geom::add(
+                p0,
+                crate::geom::add(crate::geom::scale(crate::geom::sub(p1, p0), u), crate::geom::scale(crate::geom::sub(p2, p0), v)),
+            );
+            let w = a / n as f64;
+            total += w;
+            let visible = stations.iter().any(|s| {
+                let d = crate::geom::sub(q, *s);
+                let dist = crate::geom::norm(d);
+                if dist <= 1e-6 || dist > max_range_m || crate::geom::dot(normal, d) >= 0.0 {
+                    return false;
+                }
+                let dir = crate::geom::scale(d, 1.0 / dist);
+                use crate::geom::RayCast;
+                index
+                    .cast(*s, dir, dist + 0.01)
+                    .is_some_and(|h| h.element as usize == ei && (h.t - dist).abs() < 0.01)
+            });
+            if visible {
+                seen += w;
+            }
+        }
+    }
+    if total > 0.0 {
+        seen / total
+    } else {
+        0.0
+    }
+}
+
+/// BLAKE3 of a file, lowercase hex.
+pub fn file_blake3(path: &Path) -> Result<String, InspectError> {
+    let f = std::fs::File::open(path).map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
+    let mut h = blake3::Hasher::new();
+    h.update_reader(f)
+        .map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
+    Ok(h.finalize().to_hex().to_string())
+}
+
+/// Loads and filters the design model; an empty selection is an error naming what exists.
+pub fn load_model(path: &Path, filter: &Filter) -> Result<Model, InspectError> {
+    let mut model = ifc::load(path).map_err(|e| InspectError::Input(e.to_string()))?;
+    let all_storeys: Vec<String> = {
+        let mut s: Vec<String> = model.elements.iter().filter_map(|e| e.storey.clone()).collect();
+        s.sort();
+        s.dedup();
+        s
+    };
+    model.retain(filter);
+    if model.elements.is_empty() {
+        return Err(InspectError::Input(format!(
+            "{}: the filter (storeys {:?}, classes {:?}, global_ids {:?}) selects no element with geometry; storeys in the file: {:?}",
+            path.display(),
+            filter.storeys,
+            filter.classes,
+            filter.global_ids,
+            all_storeys
+        )));
+    }
+    Ok(model)
+}
+
+/// Runs one inspection.
+pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
+    let t_all = Instant::now();
+    let mut timings = Timings::default();
+
+    let t = Instant::now();
+    let model = match (&cfg.reference, &cfg.ifc_path) {
+        (_, Some(p)) => Some(load_model(p, &cfg.filter)?),
+        (Reference::Ifc, None) => {
+            return Err(InspectError::Input("ifc_path is required when reference mode is \"ifc\"".into()))
+        }
+        (Reference::Baseline { .. }, None) => None,
+    };
+    timings.load_model_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let (mut points, header_stations) = read_scan(&cfg.scan_path)?;
+    if points.is_empty() {
+        return Err(InspectError::Input(format!("{}: the scan holds no point", cfg.scan_path.display())));
+    }
+    let baseline_points = match &cfg.reference {
+        Reference::Baseline { path, .. } => {
+            let b = read_points(path)?;
+            if b.is_empty() {
+                return Err(InspectError::Input(format!("{}: the baseline scan holds no point", path.display())));
+            }
+            Some(b)
+        }
+        Reference::Ifc => None,
+    };
+    let scan_blake3 = file_blake3(&cfg.scan_path)?;
+    timings.read_scan_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let design_index = model.as_ref().map(DesignIndex::build);
+    let baseline_index = match (&cfg.reference, baseline_points) {
+        (Reference::Baseline { options, .. }, Some(b)) => Some(BaselineIndex::build(&b, options.clone())),
+        _ => None,
+    };
+    timings.index_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let (registration, transform) = register_scan(cfg, &mut points, design_index.as_ref())?;
+    let stations: Vec<V3> = if cfg.stations.is_empty() {
+        header_stations.iter().map(|s| transform.apply(*s)).collect()
+    } else {
+        cfg.stations.clone()
+    };
+    timings.registration_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let results = deviations(cfg, &points, design_index.as_ref(), baseline_index.as_ref());
+    timings.deviation_s = t.elapsed().as_secs_f64();
+    let unattributed = results.iter().filter(|r| r.element.is_none()).count() as u64;
+
+    let t = Instant::now();
+    let empty = Model::default();
+    let m = model.as_ref().unwrap_or(&empty);
+    let mut report = report::build(m, &results, &cfg.report);
+    report.registration = registration;
+    if let Some(index) = design_index.as_ref() {
+        mark_missing(&mut report, index, m, &stations, cfg.max_range_m);
+    }
+    report.metadata = Some(Metadata {
+        timestamp: cfg.timestamp.clone(),
+        sensor_serial: cfg.sensor_serial.clone(),
+        ifc_file: cfg.ifc_path.as_ref().map(|p| file_name(p)).unwrap_or_default(),
+        ifc_blake3: model.as_ref().map(|m| m.file_blake3.clone()).unwrap_or_default(),
+        scan_file: file_name(&cfg.scan_path),
+        scan_blake3,
+        software_version: cfg.software_version.clone(),
+        mode: match cfg.reference {
+            Reference::Ifc => "ifc".to_string(),
+            Reference::Baseline { .. } => "baseline".to_string(),
+        },
+    });
+    timings.report_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let written = write_outputs(cfg, m, &results, &report)?;
+    timings.write_s = t.elapsed().as_secs_f64();
+    timings.total_s = t_all.elapsed().as_secs_f64();
+
+    Ok(Outcome {
+        report,
+        written,
+        timings,
+        scan_points: points.len() as u64,
+        unattributed,
+        elements: m.elements.len(),
+        triangles: design_index.as_ref().map_or(0, |d| d.triangle_count()),
+    })
+}
+
+/// Control-point fit, optional ICP, the residual bound; transforms `points` in place.
+fn register_scan(
+    cfg: &InspectConfig,
+    points: &mut [V3],
+    design: Option<&DesignIndex>,
+) -> Result<(Option<RegistrationReport>, Transform), InspectError> {
+    let rc = &cfg.registration;
+    let mut transform = Transform::identity();
+    let mut rep: Option<RegistrationReport> = None;
+    if let Some(path) = &rc.control_points {
+        let text = std::fs::read_to_string(path).map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
+        let pairs: Vec<ControlPair> = register::parse_control_points(&text, &path.display().to_string())
+            .map_err(|e| InspectError::Input(e.to_string()))?;
+        let fit = register::fit_control_points(&pairs, rc.with_scale).map_err(|e| InspectError::Input(e.to_string()))?;
+        let r = RegistrationReport {
+            method: if rc.with_scale { "umeyama" } else { "kabsch" }.to_string(),
+            control_points: pairs
+                .iter()
+                .zip(&fit.residuals_m)
+                .map(|(p, r)| report::ControlPointResidual {
+                    name: p.name.clone(),
+                    residual_mm: r * 1000.0,
+                })
+                .collect(),
+            rms_mm: fit.rms_m * 1000.0,
+            max_mm: fit.max_m * 1000.0,
+            icp: None,
+            bound_mm: rc.max_residual_m * 1000.0,
+            accepted: fit.rms_m <= rc.max_residual_m,
+            transform: None,
+        };
+        if let Err(e) = register::check_residual(&fit, &pairs, rc.max_residual_m) {
+            return Err(InspectError::RegistrationRefused(format!("{}: {e}", path.display())));
+        }
+        transform = fit.transform;
+        rep = Some(r);
+    }
+    if rc.icp {
+        let Some(design) = design else {
+            return Err(InspectError::Input(
+                "registration.icp needs the design model (ifc_path); it is not available against a baseline scan".into(),
+            ));
+        };
+        let icp = register::icp_point_to_plane(points, design, &transform, &rc.icp_options)
+            .map_err(|e| InspectError::RegistrationRefused(e.to_string()))?;
+        let icp_rep = IcpReport {
+            iterations: icp.iterations as u32,
+            rms_before_mm: icp.rms_before_m * 1000.0,
+            rms_after_mm: icp.rms_after_m * 1000.0,
+            inlier_pct: icp.inlier_fraction * 100.0,
+            converged: icp.converged,
+        };
+        transform = icp.transform;
+        let r = rep.get_or_insert_with(|| RegistrationReport {
+            method: "icp".to_string(),
+            control_points: Vec::new(),
+            rms_mm: icp.rms_after_m * 1000.0,
+            max_mm: icp.rms_after_m * 1000.0,
+            icp: None,
+            bound_mm: rc.max_residual_m * 1000.0,
+            accepted: true,
+            transform: None,
+        });
+        r.icp = Some(icp_rep);
+        if !icp.converged {
+            r.accepted = false;
+            return Err(InspectError::RegistrationRefused(format!(
+                "ICP did not converge in {} iterations (RMS {:.2} mm)",
+                icp.iterations,
+                icp.rms_after_m * 1000.0
+            )));
+        }
+    }
+    if transform != Transform::identity() {
+        points.par_iter_mut().for_each(|p| *p = transform.apply(*p));
+    }
+    if let Some(r) = rep.as_mut() {
+        r.transform = Some(TransformReport {
+            rotation: transform.rotation,
+            translation: transform.translation,
+            scale: transform.scale,
+        });
+    }
+    Ok((rep, transform))
+}
+
+/// An element nobody scanned although a station would have seen most of it is `missing`.
+fn mark_missing(report: &mut Report, index: &DesignIndex, model: &Model, stations: &[V3], max_range_m: f64) {
+    if stations.is_empty() {
+        return;
+    }
+    for (ei, e) in report.elements.iter_mut().enumerate() {
+        if e.verdict != "not_scanned" {
+            continue;
+        }
+        let vis = expected_visibility(index, model, ei, stations, max_range_m);
+        e.expected_visible_pct = Some(vis * 100.0);
+        if vis >= 0.5 {
+            e.verdict = "missing";
+        }
+    }
+}
+
+/// Per-point deviation against the reference.
+fn deviations(
+    cfg: &InspectConfig,
+    points: &[V3],
+    design: Option<&DesignIndex>,
+    baseline: Option<&BaselineIndex>,
+) -> Vec<PointResult> {
+    let attributed = design.map(|d| d.closest_many(points, cfg.attribution_max_m));
+    match baseline {
+        None => {
+            let closest = attributed.unwrap_or_default();
+            points
+                .par_iter()
+                .zip(closest.par_iter())
+                .map(|(p, c)| match c {
+                    Some(c) => PointResult {
+                        point: *p,
+                        element: Some(c.element),
+                        triangle: c.triangle,
+                        surface: c.point,
+                        signed_m: c.signed_m,
+                    },
+                    None => PointResult {
+                        point: *p,
+                        element: None,
+                        triangle: 0,
+                        surface: *p,
+                        signed_m: 0.0,
+                    },
+                })
+                .collect()
+        }
+        Some(b) => {
+            let hits = b.deviations(points);
+            (0..points.len())
+                .into_par_iter()
+                .map(|i| {
+                    let p = points[i];
+                    let c = attributed.as_ref().and_then(|a| a[i]);
+                    let h = hits[i];
+                    PointResult {
+                        point: p,
+                        element: c.map(|c| c.element),
+                        triangle: c.map_or(0, |c| c.triangle),
+                        surface: c.map_or(p, |c| c.point),
+                        signed_m: h.map_or(0.0, |h| h.signed_m),
+                    }
+                })
+                .collect()
+        }
+    }
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+}
+
+/// Writes `bytes` to `dir/name` through a temporary file and a rename.
+fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<PathBuf, InspectError> {
+    let path = dir.join(name);
+    let tmp = dir.join(format!(".{name}.tmp"));
+    let err = |e: std::io::Error| InspectError::Output(format!("{}: {e}", path.display()));
+    let mut f = std::fs::File::create(&tmp).map_err(err)?;
+    f.write_all(bytes).map_err(err)?;
+    f.sync_all().map_err(err)?;
+    std::fs::rename(&tmp, &path).map_err(err)?;
+    Ok(path)
+}
+
+#[derive(Serialize)]
+struct PointsFile<'a> {
+    /// Points in the scan.
+    total: u64,
+    /// Every `stride`-th point is listed.
+    stride: u64,
+    elements: Vec<&'a str>,
+    /// `[x, y, z, deviation_mm, element index or -1]`, metres.
+    points: Vec<(f64, f64, f64, f64, i64)>,
+}
+
+fn write_outputs(
+    cfg: &InspectConfig,
+    model: &Model,
+    results: &[PointResult],
+    report: &Report,
+) -> Result<Vec<PathBuf>, InspectError> {
+    let out = &cfg.output;
+    std::fs::create_dir_all(&out.dir).map_err(|e| InspectError::Output(format!("{}: {e}", out.dir.display())))?;
+    let mut written = Vec::new();
+    if out.points_json_max > 0 {
+        let stride = results.len().div_ceil(out.points_json_max).max(1);
+        let pts = PointsFile {
+            total: results.len() as u64,
+            stride: stride as u64,
+            elements: model.elements.iter().map(|e| e.global_id.as_str()).collect(),
+            points: results
+                .iter()
+                .step_by(stride)
+                .map(|r| {
+                    (
+                        round(r.point[0], 1e4),
+                        round(r.point[1], 1e4),
+                        round(r.point[2], 1e4),
+                        round(r.signed_m * 1000.0, 100.0),
+                        r.element.map_or(-1, i64::from),
+                    )
+                })
+                .collect(),
+        };
+        let json = serde_json::to_vec(&pts).map_err(|e| InspectError::Output(e.to_string()))?;
+        written.push(write_atomic(&out.dir, "points.json", &json)?);
+    }
+    let mut render_opts = out.render.clone();
+    render_opts.threshold_m = cfg.report.threshold_m;
+    if out.heatmap {
+        let png = render::heatmap_png(model, results, report, &render_opts);
+        written.push(write_atomic(&out.dir, "heatmap.png", &png)?);
+    }
+    if out.plan && !model.elements.is_empty() {
+        let png = render::plan_png(model, results, report, &render_opts);
+        written.push(write_atomic(&out.dir, "plan.png", &png)?);
+    }
+    written.push(write_atomic(&out.dir, "report.json", report::to_json(report).as_bytes())?);
+    Ok(written)
+}
+
+fn round(v: f64, k: f64) -> f64 {
+    (v * k).round() / k
+}

@@ -1,0 +1,660 @@
+//! `eds inspect scan` (scan vs IFC design or baseline scan → report.json, points.json,
+//! heatmap.png, plan.png, optionally signed into the ledger) and `eds inspect simulate`
+//! (a simulated terrestrial-scanner scan of an IFC model with injected defects).
+
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Subcommand};
+use serde::Deserialize;
+
+use eds_edge::ledger::{Entry, Ledger, SOFTWARE_VERSION};
+use eds_inspect::baseline::BaselineOptions;
+use eds_inspect::distance::DesignIndex;
+use eds_inspect::model::Filter;
+use eds_inspect::pipeline::{self, InspectConfig, InspectError, OutputConfig, Reference, RegistrationConfig};
+use eds_inspect::register::IcpOptions;
+use eds_inspect::render::RenderOptions;
+use eds_inspect::report::{ReportOptions, Tolerances};
+use eds_inspect::sim::{self, Defect, SimConfig};
+use eds_proto::record::{DeviceId, RecordKind, ReferenceModel};
+use eds_shared::keys;
+
+use super::{EXIT_ERROR, EXIT_INVALID};
+
+#[derive(Debug, Subcommand)]
+pub enum InspectCommand {
+    /// Compare a scan with the IFC design (or a baseline scan) and write report.json,
+    /// points.json, heatmap.png and plan.png. Exit 0 every element passed, 1 an element failed
+    /// or registration was refused, 2 could not run.
+    Scan(ScanArgs),
+    /// Simulate a terrestrial-laser-scanner scan of an IFC model (stations, occlusion, range
+    /// noise, density falloff) with injected defects; writes a binary PLY and the ground truth.
+    Simulate(SimulateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ScanArgs {
+    /// Inspection configuration (TOML; see docs/cli.md). Relative paths in it are relative to
+    /// the file.
+    #[arg(long)]
+    config: PathBuf,
+    /// Output directory (overrides `[output] dir`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Sign the report into this ledger (needs --key and --device-id).
+    #[arg(long)]
+    ledger: Option<PathBuf>,
+    /// Device secret key file.
+    #[arg(long)]
+    key: Option<PathBuf>,
+    /// Device id.
+    #[arg(long)]
+    device_id: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// IFC design model.
+    #[arg(long)]
+    ifc: PathBuf,
+    /// PLY file to write (binary little-endian, double x y z).
+    #[arg(long)]
+    out: PathBuf,
+    /// Ground truth JSON to write (coverage per element, realised defects).
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Defects TOML (`[[defect]]` tables; see docs/cli.md).
+    #[arg(long)]
+    defects: Option<PathBuf>,
+    /// Only this storey (name); repeatable.
+    #[arg(long)]
+    storey: Vec<String>,
+    /// Scanner stations `x,y,z` (metres, design frame); repeatable. Default: a grid.
+    #[arg(long, value_parser = parse_v3)]
+    station: Vec<[f64; 3]>,
+    /// Grid spacing of the default stations, metres.
+    #[arg(long, default_value_t = 4.0)]
+    station_spacing: f64,
+    /// Angular step between rays, degrees.
+    #[arg(long, default_value_t = 0.1)]
+    step_deg: f64,
+    /// Range noise, 1 σ, millimetres.
+    #[arg(long, default_value_t = 2.0)]
+    noise_mm: f64,
+    /// Maximum range, metres.
+    #[arg(long, default_value_t = 30.0)]
+    max_range: f64,
+    /// RNG seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn parse_v3(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>().map_err(|e| format!("{s:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+        _ => Err(format!("{s:?}: expected three finite numbers x,y,z")),
+    }
+}
+
+pub fn run(cmd: InspectCommand) -> Result<ExitCode> {
+    match cmd {
+        InspectCommand::Scan(a) => scan(a),
+        InspectCommand::Simulate(a) => simulate(a),
+    }
+}
+
+// ---------------------------------------------------------------- configuration file
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ConfigFile {
+    ifc_path: Option<PathBuf>,
+    scan_path: Option<PathBuf>,
+    sensor_serial: Option<String>,
+    /// Points farther than this from every design surface are clutter, mm.
+    attribution_max_mm: Option<f64>,
+    #[serde(default)]
+    reference: ReferenceSection,
+    #[serde(default)]
+    filter: FilterSection,
+    #[serde(default)]
+    registration: RegistrationSection,
+    /// Class → tolerance in mm; `default` for the rest.
+    #[serde(default)]
+    tolerances: BTreeMap<String, f64>,
+    #[serde(default)]
+    coverage: CoverageSection,
+    #[serde(default)]
+    clusters: ClusterSection,
+    #[serde(default)]
+    scan: ScanSection,
+    #[serde(default)]
+    camera: CameraSection,
+    #[serde(default)]
+    inference: InferenceSection,
+    #[serde(default)]
+    output: OutputSection,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ReferenceSection {
+    /// `ifc` (default) or `baseline`.
+    mode: Option<String>,
+    baseline_path: Option<PathBuf>,
+    /// 0 = plain nearest neighbour (unsigned).
+    plane_fit_k: Option<usize>,
+    viewpoint: Option<[f64; 3]>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct FilterSection {
+    #[serde(default)]
+    storeys: Vec<String>,
+    #[serde(default)]
+    classes: Vec<String>,
+    #[serde(default)]
+    global_ids: Vec<String>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct RegistrationSection {
+    control_points: Option<PathBuf>,
+    with_scale: Option<bool>,
+    icp: Option<bool>,
+    max_residual_mm: Option<f64>,
+    icp_max_iterations: Option<usize>,
+    icp_max_correspondence_mm: Option<f64>,
+    icp_max_points: Option<usize>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct CoverageSection {
+    cell_mm: Option<f64>,
+    radius_mm: Option<f64>,
+    min_pct: Option<f64>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ClusterSection {
+    link_mm: Option<f64>,
+    min_points: Option<usize>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ScanSection {
+    /// Scanner positions, design frame.
+    stations: Option<Vec<[f64; 3]>>,
+    max_range_m: Option<f64>,
+}
+
+/// The seed's camera block: the serial is used; the intrinsics are kept for depth-map inference.
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct CameraSection {
+    serial: Option<String>,
+    model: Option<String>,
+    fx: Option<f64>,
+    fy: Option<f64>,
+    cx: Option<f64>,
+    cy: Option<f64>,
+    width: Option<u32>,
+    height: Option<u32>,
+}
+
+/// The seed's inference block (`none`, `builtin` ONNX, `http`).
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct InferenceSection {
+    mode: Option<String>,
+    model_path: Option<PathBuf>,
+    url: Option<String>,
+    confidence: Option<f64>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct OutputSection {
+    dir: Option<PathBuf>,
+    threshold_mm: Option<f64>,
+    heatmap: Option<bool>,
+    plan: Option<bool>,
+    points_json_max: Option<usize>,
+    max_side_px: Option<u32>,
+}
+
+fn positive(v: Option<f64>, key: &str, file: &Path) -> Result<Option<f64>> {
+    match v {
+        Some(x) if !(x.is_finite() && x > 0.0) => {
+            bail!("{}: {key} = {x}: must be a positive number", file.display())
+        }
+        v => Ok(v),
+    }
+}
+
+/// Reads and checks an inspection configuration; relative paths are resolved against its folder.
+fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<String>)> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let f: ConfigFile = toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let rel = |p: &Path| if p.is_absolute() { p.to_path_buf() } else { base.join(p) };
+    let mut notes = Vec::new();
+
+    let scan_path = f
+        .scan_path
+        .as_deref()
+        .map(rel)
+        .ok_or_else(|| anyhow!("{}: scan_path is missing", path.display()))?;
+    let ifc_path = f.ifc_path.as_deref().map(rel);
+    let reference = match f.reference.mode.as_deref().unwrap_or("ifc") {
+        "ifc" => {
+            if ifc_path.is_none() {
+                bail!("{}: ifc_path is missing (needed by reference mode \"ifc\")", path.display());
+            }
+            Reference::Ifc
+        }
+        "baseline" => {
+            let b = f.reference.baseline_path.as_deref().map(rel).ok_or_else(|| {
+                anyhow!("{}: [reference] baseline_path is missing (mode = \"baseline\")", path.display())
+            })?;
+            let k = f.reference.plane_fit_k.unwrap_or(12);
+            if k == 1 || k == 2 {
+                bail!("{}: [reference] plane_fit_k = {k}: a plane needs 3 or more neighbours (0 = unsigned)", path.display());
+            }
+            Reference::Baseline {
+                path: b,
+                options: BaselineOptions {
+                    plane_fit_k: (k > 0).then_some(k),
+                    viewpoint: f.reference.viewpoint,
+                },
+            }
+        }
+        other => bail!("{}: [reference] mode = {other:?}: expected \"ifc\" or \"baseline\"", path.display()),
+    };
+
+    let mut tolerances = Tolerances::default();
+    for (class, mm) in &f.tolerances {
+        let mm = positive(Some(*mm), &format!("[tolerances] {class}"), path)?.unwrap_or(*mm);
+        if class == "default" {
+            tolerances.default_m = mm / 1000.0;
+        } else if class.to_ascii_lowercase().starts_with("ifc") {
+            tolerances.by_class.insert(class.clone(), mm / 1000.0);
+        } else {
+            bail!("{}: [tolerances] {class}: expected an IFC class (IfcWall, IfcColumn, ...) or \"default\"", path.display());
+        }
+    }
+    let mut report = ReportOptions {
+        tolerances,
+        ..ReportOptions::default()
+    };
+    if let Some(t) = positive(f.output.threshold_mm, "[output] threshold_mm", path)? {
+        report.threshold_m = t / 1000.0;
+    }
+    if let Some(c) = positive(f.coverage.cell_mm, "[coverage] cell_mm", path)? {
+        report.coverage_cell_m = c / 1000.0;
+    }
+    if let Some(c) = positive(f.coverage.radius_mm, "[coverage] radius_mm", path)? {
+        report.coverage_radius_m = c / 1000.0;
+    }
+    if let Some(p) = f.coverage.min_pct {
+        if !(0.0..=100.0).contains(&p) {
+            bail!("{}: [coverage] min_pct = {p}: expected 0..100", path.display());
+        }
+        report.min_coverage = p / 100.0;
+    }
+    if let Some(l) = positive(f.clusters.link_mm, "[clusters] link_mm", path)? {
+        report.cluster_link_m = l / 1000.0;
+    }
+    if let Some(n) = f.clusters.min_points {
+        report.cluster_min_points = n.max(1);
+    }
+
+    let mut registration = RegistrationConfig::default();
+    registration.control_points = f.registration.control_points.as_deref().map(rel);
+    registration.with_scale = f.registration.with_scale.unwrap_or(false);
+    registration.icp = f.registration.icp.unwrap_or(false);
+    if let Some(r) = positive(f.registration.max_residual_mm, "[registration] max_residual_mm", path)? {
+        registration.max_residual_m = r / 1000.0;
+    }
+    let mut icp = IcpOptions::default();
+    if let Some(n) = f.registration.icp_max_iterations {
+        icp.max_iterations = n.max(1);
+    }
+    if let Some(c) = positive(f.registration.icp_max_correspondence_mm, "[registration] icp_max_correspondence_mm", path)? {
+        icp.max_correspondence_m = c / 1000.0;
+    }
+    if let Some(n) = f.registration.icp_max_points {
+        icp.max_points = n.max(3);
+    }
+    registration.icp_options = icp;
+
+    let mut output = OutputConfig {
+        dir: out.unwrap_or_else(|| f.output.dir.as_deref().map(rel).unwrap_or_else(|| base.join("out"))),
+        ..OutputConfig::default()
+    };
+    output.heatmap = f.output.heatmap.unwrap_or(true);
+    output.plan = f.output.plan.unwrap_or(true);
+    if let Some(n) = f.output.points_json_max {
+        output.points_json_max = n;
+    }
+    output.render = RenderOptions {
+        max_side_px: f.output.max_side_px.unwrap_or(1600).clamp(200, 8000),
+        threshold_m: report.threshold_m,
+    };
+
+    match f.inference.mode.as_deref().unwrap_or("none") {
+        "none" => {}
+        m @ ("builtin" | "http") => notes.push(format!(
+            "[inference] mode = {m:?}: object detection on depth maps is not part of this build; the geometric inspection runs without it"
+        )),
+        other => bail!("{}: [inference] mode = {other:?}: expected \"none\", \"builtin\" or \"http\"", path.display()),
+    }
+    let _ = (&f.camera.model, f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy, f.camera.width, f.camera.height);
+    let _ = (&f.inference.model_path, &f.inference.url, f.inference.confidence);
+
+    let attribution_max_m = positive(f.attribution_max_mm, "attribution_max_mm", path)?.unwrap_or(100.0) / 1000.0;
+    let cfg = InspectConfig {
+        ifc_path,
+        scan_path,
+        reference,
+        filter: Filter {
+            storeys: f.filter.storeys,
+            classes: f.filter.classes,
+            global_ids: f.filter.global_ids,
+        },
+        registration,
+        report,
+        attribution_max_m,
+        output,
+        sensor_serial: f.sensor_serial.or(f.camera.serial).unwrap_or_default(),
+        timestamp: now_rfc3339(),
+        software_version: SOFTWARE_VERSION.to_string(),
+        stations: f.scan.stations.unwrap_or_default(),
+        max_range_m: positive(f.scan.max_range_m, "[scan] max_range_m", path)?.unwrap_or(30.0),
+    };
+    Ok((cfg, notes))
+}
+
+/// Current UTC time as RFC 3339 (seconds).
+fn now_rfc3339() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    // Civil-from-days (Howard Hinnant), proleptic Gregorian.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+// ---------------------------------------------------------------- eds inspect scan
+
+fn scan(a: ScanArgs) -> Result<ExitCode> {
+    let signer = match (&a.ledger, &a.key, &a.device_id) {
+        (None, None, None) => None,
+        (Some(db), Some(key), Some(id)) => Some((db.clone(), keys::read_secret_key(key)?, DeviceId::new(id).with_context(|| format!("--device-id {id:?}"))?)),
+        _ => bail!("--ledger, --key and --device-id go together"),
+    };
+    let (cfg, notes) = read_config(&a.config, a.out)?;
+    for n in &notes {
+        eprintln!("note: {n}");
+    }
+    let outcome = match pipeline::run(&cfg) {
+        Ok(o) => o,
+        Err(e @ InspectError::RegistrationRefused(_)) => {
+            if a.json {
+                println!("{}", serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()}));
+            } else {
+                eprintln!("eds inspect scan: {e}");
+            }
+            return Ok(ExitCode::from(EXIT_INVALID));
+        }
+        Err(e) => {
+            if a.json {
+                println!("{}", serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()}));
+            } else {
+                eprintln!("eds inspect scan: {e}");
+            }
+            return Ok(ExitCode::from(EXIT_ERROR));
+        }
+    };
+    let r = &outcome.report;
+    let failed: Vec<&str> = r.elements.iter().filter(|e| e.verdict == "fail").map(|e| e.global_id.as_str()).collect();
+    let mut record = None;
+    if let Some((db, key, device)) = signer {
+        record = Some(sign_report(&db, &key, device, &cfg, &outcome)?);
+    }
+    if a.json {
+        let v = serde_json::json!({
+            "ok": true,
+            "compliant_pct": r.compliant_pct,
+            "coverage_pct": r.coverage_pct,
+            "max_deviation_mm": r.max_deviation_mm,
+            "mean_deviation_mm": r.mean_deviation_mm,
+            "point_count": r.point_count,
+            "scan_points": outcome.scan_points,
+            "unattributed": outcome.unattributed,
+            "elements": outcome.elements,
+            "failed": failed,
+            "clusters": r.clusters.len(),
+            "timings": outcome.timings,
+            "written": outcome.written,
+            "ledger_sequence": record,
+        });
+        println!("{v}");
+    } else {
+        println!(
+            "inspected {} elements ({} triangles) with {} scan points ({} unattributed) in {:.1} s",
+            outcome.elements, outcome.triangles, outcome.scan_points, outcome.unattributed, outcome.timings.total_s
+        );
+        println!(
+            "compliant {:.1} % within {} mm, coverage {:.1} %, max {:.1} mm, mean {:.2} mm, {} anomaly clusters",
+            r.compliant_pct, r.threshold_mm, r.coverage_pct, r.max_deviation_mm, r.mean_deviation_mm, r.clusters.len()
+        );
+        let counts = |v: &str| r.elements.iter().filter(|e| e.verdict == v).count();
+        println!("verdicts: {} pass, {} fail, {} not scanned", counts("pass"), counts("fail"), counts("not_scanned"));
+        for e in r.elements.iter().filter(|e| e.verdict == "fail") {
+            println!(
+                "  FAIL {} {} {:?}: p95 {:.1} mm, max {:.1} mm, compliant {:.1} % (tolerance {} mm), coverage {:.0} %",
+                e.class, e.global_id, e.name, e.abs_mm.p95, e.abs_mm.max, e.compliant_pct, e.tolerance_mm, e.coverage_pct
+            );
+        }
+        for p in &outcome.written {
+            println!("wrote {}", p.display());
+        }
+        if let Some(seq) = record {
+            println!("signed into the ledger as sequence {seq}");
+        }
+    }
+    Ok(if failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(EXIT_INVALID) })
+}
+
+/// Appends the report (summary inline, files as blobs) to the ledger; returns its sequence.
+fn sign_report(
+    db: &Path,
+    key: &ed25519_dalek::SigningKey,
+    device: DeviceId,
+    cfg: &InspectConfig,
+    outcome: &pipeline::Outcome,
+) -> Result<u64> {
+    let r = &outcome.report;
+    let mut entry = Entry::new(RecordKind::Report, device);
+    entry.sensor_serial = cfg.sensor_serial.clone();
+    entry.software_version = SOFTWARE_VERSION.to_owned();
+    let summary = serde_json::json!({
+        "compliant_pct": r.compliant_pct,
+        "max_deviation_mm": r.max_deviation_mm,
+        "mean_deviation_mm": r.mean_deviation_mm,
+        "point_count": r.point_count,
+        "threshold_mm": r.threshold_mm,
+        "coverage_pct": r.coverage_pct,
+        "failed": r.elements.iter().filter(|e| e.verdict == "fail").map(|e| e.global_id.clone()).collect::<Vec<_>>(),
+    });
+    entry.payload = serde_json::to_vec(&summary)?;
+    for p in &outcome.written {
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let ty = if name.ends_with(".png") { "image/png" } else { "application/json" };
+        let content = std::fs::read(p).with_context(|| format!("{}", p.display()))?;
+        entry.blobs.push((name, ty.to_owned(), content));
+    }
+    if let (Some(path), Some(meta)) = (&cfg.ifc_path, &r.metadata) {
+        if let Some(h) = &meta.ifc_blake3 {
+            let mut b = [0u8; 32];
+            hex::decode_to_slice(h, &mut b)?;
+            entry.reference_model = Some(ReferenceModel {
+                name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+                blake3: b,
+            });
+        }
+    }
+    let ledger = Ledger::open(db)?;
+    Ok(ledger.append(key, entry)?.sequence)
+}
+
+// ---------------------------------------------------------------- eds inspect simulate
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DefectsFile {
+    #[serde(default)]
+    defect: Vec<DefectEntry>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DefectEntry {
+    kind: String,
+    element: String,
+    center: Option<[f64; 3]>,
+    area_m2: Option<f64>,
+    depth_mm: Option<f64>,
+    height_mm: Option<f64>,
+    angle_deg: Option<f64>,
+    axis: Option<[f64; 3]>,
+}
+
+fn read_defects(path: &Path) -> Result<Vec<Defect>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let f: DefectsFile = toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    f.defect
+        .into_iter()
+        .enumerate()
+        .map(|(i, d)| {
+            let at = format!("{}: defect {} ({})", path.display(), i + 1, d.kind);
+            let need = |v: Option<f64>, k: &str| v.ok_or_else(|| anyhow!("{at}: {k} is missing"));
+            Ok(match d.kind.as_str() {
+                "depression" => Defect::Depression {
+                    element: d.element,
+                    center: d.center.ok_or_else(|| anyhow!("{at}: center is missing"))?,
+                    area_m2: need(d.area_m2, "area_m2")?,
+                    depth_m: need(d.depth_mm, "depth_mm")? / 1000.0,
+                },
+                "bulge" => Defect::Bulge {
+                    element: d.element,
+                    center: d.center.ok_or_else(|| anyhow!("{at}: center is missing"))?,
+                    area_m2: need(d.area_m2, "area_m2")?,
+                    height_m: need(d.height_mm, "height_mm")? / 1000.0,
+                },
+                "tilt" => Defect::Tilt {
+                    element: d.element,
+                    angle_deg: need(d.angle_deg, "angle_deg")?,
+                    axis: d.axis.unwrap_or([1.0, 0.0, 0.0]),
+                },
+                "missing" => Defect::Missing { element: d.element },
+                other => bail!("{at}: kind {other:?}: expected depression, bulge, tilt or missing"),
+            })
+        })
+        .collect()
+}
+
+fn simulate(a: SimulateArgs) -> Result<ExitCode> {
+    let filter = Filter {
+        storeys: a.storey.clone(),
+        ..Filter::default()
+    };
+    let design = pipeline::load_model(&a.ifc, &filter).map_err(|e| anyhow!("{e}"))?;
+    let defects = match &a.defects {
+        Some(p) => read_defects(p)?,
+        None => Vec::new(),
+    };
+    for d in &defects {
+        let id = match d {
+            Defect::Depression { element, .. }
+            | Defect::Bulge { element, .. }
+            | Defect::Tilt { element, .. }
+            | Defect::Missing { element } => element,
+        };
+        if design.by_global_id(id).is_none() {
+            bail!("defect on element {id}: no such GlobalId among the {} selected elements", design.elements.len());
+        }
+    }
+    let built = sim::as_built(&design, &defects);
+    let scene = DesignIndex::build(&built);
+    let stations = if a.station.is_empty() {
+        let design_scene = DesignIndex::build(&design);
+        sim::stations_on_grid(&design, &design_scene, a.station_spacing, 1.5, a.storey.first().map(String::as_str))
+    } else {
+        a.station.clone()
+    };
+    if stations.is_empty() {
+        bail!("no scanner station: none of the grid positions is inside the building; give --station x,y,z");
+    }
+    let mut cfg = SimConfig::tls(stations.clone());
+    cfg.angular_step_deg = a.step_deg;
+    cfg.noise_sigma_m = a.noise_mm / 1000.0;
+    cfg.max_range_m = a.max_range;
+    cfg.seed = a.seed;
+    let t = std::time::Instant::now();
+    let s = sim::simulate(&design, &scene, &cfg, &defects);
+    let file = std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    let mut w = BufWriter::new(file);
+    eds_inspect::scan::write_ply(&mut w, &s.points).with_context(|| format!("{}", a.out.display()))?;
+    drop(w);
+    if let Some(tp) = &a.truth {
+        let truth = serde_json::json!({
+            "stations": stations,
+            "points": s.points.len(),
+            "coverage": design.elements.iter().zip(&s.truth.coverage).map(|(e, c)| serde_json::json!({
+                "global_id": e.global_id, "class": e.class, "coverage_pct": c * 100.0,
+            })).collect::<Vec<_>>(),
+            "defects": s.truth.defects.iter().map(|d| serde_json::json!({
+                "element": d.element, "kind": d.kind, "centroid": d.centroid,
+                "magnitude_mm": d.magnitude_m * 1000.0, "area_m2": d.area_m2,
+            })).collect::<Vec<_>>(),
+        });
+        std::fs::write(tp, serde_json::to_vec_pretty(&truth)?).with_context(|| format!("{}", tp.display()))?;
+    }
+    println!(
+        "simulated {} points from {} stations over {} elements in {:.1} s; wrote {}",
+        s.points.len(),
+        stations.len(),
+        design.elements.len(),
+        t.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
