@@ -17,8 +17,8 @@ use std::num::NonZeroUsize;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, SymmetricEigen};
-use rayon::prelude::*;
 
+use crate::distance::morton::map_in_morton_order;
 use crate::geom::{add, dot, scale, sub, V3};
 
 /// How deviations against the baseline are measured.
@@ -111,7 +111,7 @@ impl std::error::Error for BaselineError {}
 
 /// A fitted plane: unit normal and offset, `dot(n, x) = offset` on the plane. A zero normal
 /// marks a neighbourhood with no defined plane.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct Plane {
     n: V3,
     offset: f64,
@@ -220,11 +220,7 @@ impl BaselineIndex {
 
     /// Deviations of many points, in parallel, same order.
     pub fn deviations(&self, points: &[V3]) -> Vec<Option<BaselineHit>> {
-        points
-            .par_iter()
-            .with_min_len(1024)
-            .map(|&p| self.deviation(p))
-            .collect()
+        map_in_morton_order(points, |p| self.deviation(p))
     }
 }
 
@@ -233,34 +229,30 @@ fn fit_planes(tree: &Tree, points: &[V3], k: usize, viewpoint: Option<V3>) -> Ve
     let k = NonZeroUsize::new(k.min(points.len())).expect("k >= 3 and points non-empty");
     let n = points.len() as f64;
     let centre = scale(points.iter().fold([0.0; 3], |a, &p| add(a, p)), 1.0 / n);
-    points
-        .par_iter()
-        .with_min_len(256)
-        .map(|p| {
-            let nbrs = tree
-                .query(p)
-                .nearest_n::<SquaredEuclidean<f64>>(k)
-                .execute();
-            let pts = nbrs.iter().map(|r| points[r.item as usize]);
-            let Some((c, mut nrm)) = pca_plane(pts) else {
-                return Plane {
-                    n: [0.0; 3],
-                    offset: 0.0,
-                };
+    map_in_morton_order(points, |p| {
+        let nbrs = tree
+            .query(&p)
+            .nearest_n::<SquaredEuclidean<f64>>(k)
+            .execute();
+        let pts = nbrs.iter().map(|r| points[r.item as usize]);
+        let Some((c, mut nrm)) = pca_plane(pts) else {
+            return Plane {
+                n: [0.0; 3],
+                offset: 0.0,
             };
-            let toward = match viewpoint {
-                Some(v) => dot(sub(v, c), nrm) >= 0.0,
-                None => dot(sub(c, centre), nrm) >= 0.0,
-            };
-            if !toward {
-                nrm = scale(nrm, -1.0);
-            }
-            Plane {
-                n: nrm,
-                offset: dot(nrm, c),
-            }
-        })
-        .collect()
+        };
+        let toward = match viewpoint {
+            Some(v) => dot(sub(v, c), nrm) >= 0.0,
+            None => dot(sub(c, centre), nrm) >= 0.0,
+        };
+        if !toward {
+            nrm = scale(nrm, -1.0);
+        }
+        Plane {
+            n: nrm,
+            offset: dot(nrm, c),
+        }
+    })
 }
 
 /// Centroid and unit normal (least-variance direction) of `pts`; `None` when the points do

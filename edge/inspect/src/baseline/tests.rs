@@ -2,6 +2,7 @@
 //! shift, brute-force nearest neighbours, bad input.
 
 use proptest::prelude::*;
+use rayon::prelude::*;
 
 use super::*;
 use crate::geom::{cross, norm, normalize};
@@ -223,7 +224,7 @@ fn throughput() {
             .collect()
     };
     let n = 1_000_000;
-    let base = room(n, 0.0);
+    let base = room(n, 0.001); // 1 mm sensor noise
     let queries = room(n, 0.05);
     for opts in [UNSIGNED, BaselineOptions::default()] {
         let t0 = std::time::Instant::now();
@@ -241,4 +242,120 @@ fn throughput() {
             rayon::current_num_threads()
         );
     }
+}
+
+/// Tuning runs (tree layout, float type, query order); prints q/s per variant.
+#[test]
+#[ignore = "tuning measurement, run by hand in release"]
+fn tuning() {
+    use kiddo::{Eytzinger, KdTree, VecOfArenas};
+    let mut rng = Rng(9);
+    let mut room = |n: usize, jitter: f64| -> Vec<V3> {
+        (0..n)
+            .map(|_| {
+                let (a, b) = (rng.f(), rng.f());
+                let off = (rng.f() - 0.5) * 2.0 * jitter;
+                match (rng.f() * 6.0) as usize {
+                    0 => [a * 10.0, b * 8.0, off],
+                    1 => [a * 10.0, b * 8.0, 3.0 + off],
+                    2 => [off, a * 8.0, b * 3.0],
+                    3 => [10.0 + off, a * 8.0, b * 3.0],
+                    4 => [a * 10.0, off, b * 3.0],
+                    _ => [a * 10.0, 8.0 + off, b * 3.0],
+                }
+            })
+            .collect()
+    };
+    let n = 1_000_000;
+    let base = room(n, 0.001); // 1 mm sensor noise
+    let queries = room(n, 0.05);
+    let time = |name: &str, f: &dyn Fn() -> f64| {
+        let t0 = std::time::Instant::now();
+        let s = f();
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "tuning {name}: {dt:.3} s = {:.2} M q/s (check {s:.3})",
+            n as f64 / dt / 1e6
+        );
+    };
+    let t64 = ImmutableKdTree::<f64, 3>::new_from_slice_parallel(&base).unwrap();
+    time("f64 B32 single", &|| {
+        queries
+            .par_iter()
+            .map(|q| {
+                t64.query(q)
+                    .nearest_one::<SquaredEuclidean<f64>>()
+                    .execute()
+                    .distance
+            })
+            .sum()
+    });
+    time("f64 B32 batch", &|| {
+        let r = t64
+            .query_batch(&queries)
+            .nearest_one::<SquaredEuclidean<f64>>()
+            .execute();
+        (0..n).map(|i| r[i].distance).sum()
+    });
+    let order = crate::distance::morton::morton_order(&queries);
+    time("f64 B32 morton", &|| {
+        order
+            .par_iter()
+            .map(|&i| {
+                t64.query(&queries[i as usize])
+                    .nearest_one::<SquaredEuclidean<f64>>()
+                    .execute()
+                    .distance
+            })
+            .sum()
+    });
+    let b32: Vec<[f32; 3]> = base.iter().map(|p| p.map(|x| x as f32)).collect();
+    let q32: Vec<[f32; 3]> = queries.iter().map(|p| p.map(|x| x as f32)).collect();
+    let t32 = ImmutableKdTree::<f32, 3>::new_from_slice_parallel(&b32).unwrap();
+    time("f32 B32 single", &|| {
+        q32.par_iter()
+            .map(|q| {
+                t32.query(q)
+                    .nearest_one::<SquaredEuclidean<f32>>()
+                    .execute()
+                    .distance as f64
+            })
+            .sum()
+    });
+    time("f32 B32 morton", &|| {
+        order
+            .par_iter()
+            .map(|&i| {
+                t32.query(&q32[i as usize])
+                    .nearest_one::<SquaredEuclidean<f32>>()
+                    .execute()
+                    .distance as f64
+            })
+            .sum()
+    });
+    type T64<const B: usize> = KdTree<f64, u32, Eytzinger, VecOfArenas<f64, u32, 3, B>, 3, B>;
+    let t = T64::<64>::new_from_slice_parallel(&base).unwrap();
+    time("f64 B64 morton", &|| {
+        order
+            .par_iter()
+            .map(|&i| {
+                t.query(&queries[i as usize])
+                    .nearest_one::<SquaredEuclidean<f64>>()
+                    .execute()
+                    .distance
+            })
+            .sum()
+    });
+    let t = T64::<16>::new_from_slice_parallel(&base).unwrap();
+    time("f64 B16 morton", &|| {
+        order
+            .par_iter()
+            .map(|&i| {
+                t.query(&queries[i as usize])
+                    .nearest_one::<SquaredEuclidean<f64>>()
+                    .execute()
+                    .distance
+            })
+            .sum()
+    });
 }

@@ -14,6 +14,7 @@
 //!   point wins (the point is on that element's outside).
 
 pub mod bvh;
+pub mod morton;
 pub mod normals;
 pub mod tri;
 
@@ -21,8 +22,6 @@ pub mod tri;
 mod tests;
 
 use std::fmt;
-
-use rayon::prelude::*;
 
 use crate::geom::{dot, norm, sub, RayCast, RayHit, SurfaceQuery, V3};
 use crate::model::Model;
@@ -332,11 +331,7 @@ impl DesignIndex {
 
     /// [`DesignIndex::closest`] for many points, in parallel (rayon), same order.
     pub fn closest_many(&self, points: &[V3], max_dist: f64) -> Vec<Option<Closest>> {
-        points
-            .par_iter()
-            .with_min_len(1024)
-            .map(|&p| self.closest(p, max_dist))
-            .collect()
+        morton::map_in_morton_order(points, |p| self.closest(p, max_dist))
     }
 }
 
