@@ -7,7 +7,15 @@
 //! baseline point: `signed = dot(p - c, n)`. Normals point toward the viewpoint when there
 //! is one, else away from the centroid of the whole baseline. Neighbourhoods that are not
 //! planar enough to define a normal (collinear or coincident points) fall back to the plain
-//! nearest distance.
+//! nearest distance. Batches run in Morton order ([`crate::distance::morton`]) on rayon.
+//!
+//! Tree: `kiddo::ImmutableKdTree<f64, 3>` (bucket 32). Tried on 1 M surface points / 1 M
+//! random-order queries: `f32` coordinates and buckets of 16 were within noise of it, 64 was
+//! slower, kiddo's `query_batch` was 1.4× and Morton-ordered queries 2–5× faster than
+//! one-by-one queries in input order. Measured (release, 2 shared threads, ±30 %): 0.41–0.50 M
+//! q/s nearest neighbour, 0.33 M q/s with plane fit (k = 12, planes precomputed at build:
+//! 8.4 s for 1 M points), against scipy `cKDTree.query(workers=-1)` at 0.11–0.12 M q/s in the
+//! same session (`baseline::tests::throughput`, `baseline::tests::tuning`).
 
 #[cfg(test)]
 mod tests;

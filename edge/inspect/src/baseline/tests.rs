@@ -230,17 +230,19 @@ fn throughput() {
         let t0 = std::time::Instant::now();
         let idx = BaselineIndex::build(&base, opts.clone());
         let build_s = t0.elapsed().as_secs_f64();
-        let t0 = std::time::Instant::now();
-        let out = idx.deviations(&queries);
-        let s = t0.elapsed().as_secs_f64();
-        let sum: f64 = out.iter().map(|h| h.unwrap().signed_m).sum();
-        println!(
+        for _ in 0..2 {
+            let t0 = std::time::Instant::now();
+            let out = idx.deviations(&queries);
+            let s = t0.elapsed().as_secs_f64();
+            let sum: f64 = out.iter().map(|h| h.unwrap().signed_m).sum();
+            println!(
             "baseline: plane_fit_k {:?}: build {build_s:.3} s, {n} queries {s:.3} s = {:.2} M q/s (mean {:.2} mm, {} threads)",
             opts.plane_fit_k,
             n as f64 / s / 1e6,
             sum / n as f64 * 1e3,
             rayon::current_num_threads()
         );
+        }
     }
 }
 

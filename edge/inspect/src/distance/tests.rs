@@ -422,7 +422,7 @@ fn throughput() {
             add(q, scale(e.normal(t), (rng.next_f64() - 0.5) * 0.1))
         })
         .collect();
-    for max_dist in [f64::INFINITY, 0.1] {
+    for max_dist in [f64::INFINITY, f64::INFINITY, 0.1, 0.1] {
         let t0 = std::time::Instant::now();
         let out = idx.closest_many(&pts, max_dist);
         let s = t0.elapsed().as_secs_f64();
