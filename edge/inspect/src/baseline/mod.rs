@@ -1,7 +1,8 @@
 //! Change detection against a previous (baseline) scan: nearest neighbour through a `kiddo`
 //! k-d tree, optionally signed along a normal fitted to the baseline's neighbourhood.
 //!
-//! With plane fit, every baseline point gets its plane at build time (in parallel): the
+//! With plane fit, every baseline point used gets its plane on first use (or all at once,
+//! in parallel, through [`BaselineIndex::precompute_planes`]): the
 //! centroid `c` and the least-variance direction `n` (PCA) of its `k` nearest baseline
 //! points (itself included). A query point `p` is measured against the plane of its nearest
 //! baseline point: `signed = dot(p - c, n)`. Normals point toward the viewpoint when there
@@ -12,9 +13,11 @@
 //! Tree: `kiddo::ImmutableKdTree<f64, 3>` (bucket 32). Tried on 1 M surface points / 1 M
 //! random-order queries: `f32` coordinates and buckets of 16 were within noise of it, 64 was
 //! slower, kiddo's `query_batch` was 1.4× and Morton-ordered queries 2–5× faster than
-//! one-by-one queries in input order. Measured (release, 2 shared threads, ±30 %): 0.41–0.50 M
-//! q/s nearest neighbour, 0.33 M q/s with plane fit (k = 12, planes precomputed at build:
-//! 8.4 s for 1 M points), against scipy `cKDTree.query(workers=-1)` at 0.11–0.12 M q/s in the
+//! one-by-one queries in input order. Measured (release, 2 shared threads, ±30 %), 1 M
+//! baseline / 1 M queries: nearest neighbour 0.45–0.50 M q/s; plane fit k = 12 fitted on
+//! use 0.17 M q/s on the first pass (it fits ~1 M planes) and 0.52 M q/s after; fitting all
+//! planes up front takes 5.7 s, then 0.56–0.60 M q/s, so fitting on use is the default.
+//! scipy `cKDTree.query(workers=-1)` on the same distribution ran at 0.11–0.14 M q/s in the
 //! same session (`baseline::tests::throughput`, `baseline::tests::tuning`).
 
 #[cfg(test)]
@@ -22,11 +25,13 @@ mod tests;
 
 use std::fmt;
 use std::num::NonZeroUsize;
+use std::sync::OnceLock;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, SymmetricEigen};
+use rayon::prelude::*;
 
-use crate::distance::morton::map_in_morton_order;
+use crate::distance::morton::{map_in_morton_order, morton_order};
 use crate::geom::{add, dot, scale, sub, V3};
 
 /// How deviations against the baseline are measured.
@@ -132,8 +137,19 @@ type Tree = ImmutableKdTree<f64, 3>;
 pub struct BaselineIndex {
     tree: Option<Tree>,
     points: Vec<V3>,
-    planes: Option<Vec<Plane>>,
+    planes: Option<Planes>,
     opts: BaselineOptions,
+}
+
+/// Per-baseline-point planes, fitted on first use (or all at once by
+/// [`BaselineIndex::precompute_planes`]).
+#[derive(Debug)]
+struct Planes {
+    k: NonZeroUsize,
+    /// Centroid of the whole baseline (orientation without a viewpoint).
+    centre: V3,
+    viewpoint: Option<V3>,
+    cells: Vec<OnceLock<Plane>>,
 }
 
 impl BaselineIndex {
@@ -168,7 +184,15 @@ impl BaselineIndex {
             )
         };
         let planes = match (&tree, opts.plane_fit_k) {
-            (Some(tree), Some(k)) => Some(fit_planes(tree, points, k, opts.viewpoint)),
+            (Some(_), Some(k)) => Some(Planes {
+                k: NonZeroUsize::new(k.min(points.len())).expect("k >= 3, points non-empty"),
+                centre: scale(
+                    points.iter().fold([0.0; 3], |a, &p| add(a, p)),
+                    1.0 / points.len() as f64,
+                ),
+                viewpoint: opts.viewpoint,
+                cells: (0..points.len()).map(|_| OnceLock::new()).collect(),
+            }),
             _ => None,
         };
         Ok(BaselineIndex {
@@ -209,8 +233,8 @@ impl BaselineIndex {
         let d = sub(p, q);
         let distance_m = dot(d, d).sqrt();
         let signed_m = match &self.planes {
-            Some(planes) => {
-                let pl = planes[i as usize];
+            Some(_) => {
+                let pl = self.plane(i as usize);
                 if pl.n == [0.0; 3] {
                     distance_m
                 } else {
@@ -226,41 +250,55 @@ impl BaselineIndex {
         })
     }
 
+    /// The fitted plane of baseline point `i` (fitted now if it was not yet).
+    fn plane(&self, i: usize) -> Plane {
+        let (Some(pl), Some(tree)) = (&self.planes, &self.tree) else {
+            return Plane::default();
+        };
+        *pl.cells[i].get_or_init(|| fit_plane(tree, &self.points, i, pl))
+    }
+
+    /// Fits every baseline point's plane now, in parallel. Planes are otherwise fitted on
+    /// first use, which costs less when the queries touch only part of the baseline; this
+    /// suits building once and querying from many threads with even latency.
+    pub fn precompute_planes(&self) {
+        if self.planes.is_some() {
+            morton_order(&self.points)
+                .par_iter()
+                .with_min_len(256)
+                .for_each(|&i| {
+                    self.plane(i as usize);
+                });
+        }
+    }
+
     /// Deviations of many points, in parallel, same order.
     pub fn deviations(&self, points: &[V3]) -> Vec<Option<BaselineHit>> {
         map_in_morton_order(points, |p| self.deviation(p))
     }
 }
 
-/// The plane of every baseline point's `k` nearest neighbours, oriented.
-fn fit_planes(tree: &Tree, points: &[V3], k: usize, viewpoint: Option<V3>) -> Vec<Plane> {
-    let k = NonZeroUsize::new(k.min(points.len())).expect("k >= 3 and points non-empty");
-    let n = points.len() as f64;
-    let centre = scale(points.iter().fold([0.0; 3], |a, &p| add(a, p)), 1.0 / n);
-    map_in_morton_order(points, |p| {
-        let nbrs = tree
-            .query(&p)
-            .nearest_n::<SquaredEuclidean<f64>>(k)
-            .execute();
-        let pts = nbrs.iter().map(|r| points[r.item as usize]);
-        let Some((c, mut nrm)) = pca_plane(pts) else {
-            return Plane {
-                n: [0.0; 3],
-                offset: 0.0,
-            };
-        };
-        let toward = match viewpoint {
-            Some(v) => dot(sub(v, c), nrm) >= 0.0,
-            None => dot(sub(c, centre), nrm) >= 0.0,
-        };
-        if !toward {
-            nrm = scale(nrm, -1.0);
-        }
-        Plane {
-            n: nrm,
-            offset: dot(nrm, c),
-        }
-    })
+/// The oriented plane of the `k` nearest baseline points around point `i`.
+fn fit_plane(tree: &Tree, points: &[V3], i: usize, pl: &Planes) -> Plane {
+    let nbrs = tree
+        .query(&points[i])
+        .nearest_n::<SquaredEuclidean<f64>>(pl.k)
+        .execute();
+    let pts = nbrs.iter().map(|r| points[r.item as usize]);
+    let Some((c, mut nrm)) = pca_plane(pts) else {
+        return Plane::default();
+    };
+    let toward = match pl.viewpoint {
+        Some(v) => dot(sub(v, c), nrm) >= 0.0,
+        None => dot(sub(c, pl.centre), nrm) >= 0.0,
+    };
+    if !toward {
+        nrm = scale(nrm, -1.0);
+    }
+    Plane {
+        n: nrm,
+        offset: dot(nrm, c),
+    }
 }
 
 /// Centroid and unit normal (least-variance direction) of `pts`; `None` when the points do

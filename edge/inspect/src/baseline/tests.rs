@@ -226,9 +226,16 @@ fn throughput() {
     let n = 1_000_000;
     let base = room(n, 0.001); // 1 mm sensor noise
     let queries = room(n, 0.05);
-    for opts in [UNSIGNED, BaselineOptions::default()] {
+    for (opts, pre) in [
+        (UNSIGNED, false),
+        (BaselineOptions::default(), false),
+        (BaselineOptions::default(), true),
+    ] {
         let t0 = std::time::Instant::now();
         let idx = BaselineIndex::build(&base, opts.clone());
+        if pre {
+            idx.precompute_planes();
+        }
         let build_s = t0.elapsed().as_secs_f64();
         for _ in 0..2 {
             let t0 = std::time::Instant::now();
@@ -236,7 +243,7 @@ fn throughput() {
             let s = t0.elapsed().as_secs_f64();
             let sum: f64 = out.iter().map(|h| h.unwrap().signed_m).sum();
             println!(
-            "baseline: plane_fit_k {:?}: build {build_s:.3} s, {n} queries {s:.3} s = {:.2} M q/s (mean {:.2} mm, {} threads)",
+            "baseline: plane_fit_k {:?} precompute {pre}: build {build_s:.3} s, {n} queries {s:.3} s = {:.2} M q/s (mean {:.2} mm, {} threads)",
             opts.plane_fit_k,
             n as f64 / s / 1e6,
             sum / n as f64 * 1e3,
@@ -360,4 +367,16 @@ fn tuning() {
             })
             .sum()
     });
+}
+
+#[test]
+fn precomputed_planes_equal_planes_fitted_on_use() {
+    let base = sphere_points([0.0; 3], 2.0, 5_000);
+    let queries: Vec<V3> = sphere_points([0.0; 3], 2.03, 700);
+    let lazy = BaselineIndex::build(&base, BaselineOptions::default());
+    let pre = BaselineIndex::build(&base, BaselineOptions::default());
+    pre.precompute_planes();
+    assert_eq!(lazy.deviations(&queries), pre.deviations(&queries));
+    let one: Vec<_> = queries.iter().map(|&q| lazy.deviation(q)).collect();
+    assert_eq!(one, pre.deviations(&queries));
 }
