@@ -24,6 +24,7 @@
 use super::ReportError;
 use crate::geom::{add, cross, dot, norm, normalize, scale, sub, V3};
 use crate::model::Model;
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 use std::ops::Range;
@@ -428,10 +429,22 @@ impl CoverageGrid {
     /// Marks the cells a point covers: its home cell and the cells of the same element within
     /// the radius of `surface` that face the same way. Thread-safe.
     pub fn mark(&self, element: u32, triangle: u32, surface: V3) {
+        let home = self.home_cell(element, triangle, surface);
+        self.mark_with_home(element, triangle, surface, home);
+    }
+
+    /// [`CoverageGrid::mark`] with the home cell already known.
+    pub(crate) fn mark_with_home(
+        &self,
+        element: u32,
+        triangle: u32,
+        surface: V3,
+        home: Option<u32>,
+    ) {
         let Some(tg) = self.tri(element, triangle) else {
             return;
         };
-        if let Some(h) = self.home_cell(element, triangle, surface) {
+        if let Some(h) = home {
             self.set(h as usize);
         }
         let r = self.radius_m;
@@ -466,6 +479,69 @@ impl CoverageGrid {
                 }
             }
         }
+    }
+
+    /// Marks coverage for surface points grouped by home cell: the points of cell `k` are
+    /// `surfaces[offsets[k]..offsets[k + 1]]`. The same cells as [`CoverageGrid::mark`] on
+    /// every point, but one neighbourhood query per cell instead of per point.
+    pub(crate) fn mark_grouped(&self, offsets: &[usize], surfaces: &[V3]) {
+        let r = self.radius_m;
+        (0..self.cells.len()).into_par_iter().for_each(|k| {
+            let pts = &surfaces[offsets[k]..offsets[k + 1]];
+            if pts.is_empty() {
+                return;
+            }
+            self.set(k);
+            if r <= 0.0 {
+                return;
+            }
+            let home = &self.cells[k];
+            let Some(n) = self.tri(home.element, home.triangle).map(|t| t.normal) else {
+                return;
+            };
+            let reach = pts
+                .iter()
+                .map(|p| norm(sub(*p, home.center)))
+                .fold(0.0, f64::max)
+                + r;
+            let lo = voxel(sub(home.center, [reach; 3]), self.voxel_m);
+            let hi = voxel(add(home.center, [reach; 3]), self.voxel_m);
+            for x in lo[0]..=hi[0] {
+                for y in lo[1]..=hi[1] {
+                    for z in lo[2]..=hi[2] {
+                        let Some(&(s, e)) = self.voxels.get(&[x, y, z]) else {
+                            continue;
+                        };
+                        for &ci in &self.by_voxel[s as usize..e as usize] {
+                            if self.covered[ci as usize].load(Relaxed) {
+                                continue;
+                            }
+                            let c = &self.cells[ci as usize];
+                            if c.element != home.element {
+                                continue;
+                            }
+                            let d = sub(c.center, home.center);
+                            if dot(d, d) > reach * reach {
+                                continue;
+                            }
+                            let cn = self
+                                .tri(c.element, c.triangle)
+                                .map_or([0.0; 3], |t| t.normal);
+                            if dot(cn, n) < NORMAL_MIN_DOT {
+                                continue;
+                            }
+                            let hit = pts.iter().any(|p| {
+                                let d = sub(c.center, *p);
+                                dot(d, d) <= r * r
+                            });
+                            if hit {
+                                self.set(ci as usize);
+                            }
+                        }
+                    }
+                }
+            }
+        });
     }
 
     #[inline]

@@ -21,6 +21,7 @@
 
 pub mod cluster;
 pub mod coverage;
+mod error;
 pub mod meta;
 pub mod stats;
 #[cfg(test)]
@@ -28,6 +29,7 @@ mod tests;
 
 pub use cluster::{MIN_CLUSTER_AREA_M2, MIN_CORE_SHARE};
 pub use coverage::{CoverageCell, CoverageGrid, MAX_CELLS};
+pub use error::ReportError;
 pub use meta::{ControlPointResidual, IcpReport, Metadata, RegistrationReport};
 
 use crate::geom::V3;
@@ -229,205 +231,6 @@ pub const PASS_COMPLIANT_PCT: f64 = 95.0;
 /// are clutter or gross defects, not evidence that the design surface was seen).
 pub const COVERAGE_PLAUSIBLE_FACTOR: f64 = 10.0;
 
-/// Why a report could not be built. Every variant names what is wrong and where.
-#[derive(Debug, Clone, PartialEq)]
-#[non_exhaustive]
-pub enum ReportError {
-    /// A [`ReportOptions`] field is out of range.
-    BadOption {
-        /// Field name.
-        name: &'static str,
-        /// Its value.
-        value: f64,
-        /// What it must be.
-        expected: &'static str,
-    },
-    /// A class tolerance (or the default) is not a finite number > 0.
-    BadTolerance {
-        /// Class key, or `default_m`.
-        class: String,
-        /// Its value, metres.
-        value: f64,
-    },
-    /// A point result names an element the model does not have.
-    ElementOutOfRange {
-        /// Index of the point result.
-        index: usize,
-        /// Element index it names.
-        element: u32,
-        /// Elements in the model.
-        elements: usize,
-    },
-    /// A point result names a triangle its element does not have.
-    TriangleOutOfRange {
-        /// Index of the point result.
-        index: usize,
-        /// GlobalId of the element.
-        element: String,
-        /// Triangle index it names.
-        triangle: u32,
-        /// Triangles in the element's mesh.
-        triangles: usize,
-    },
-    /// A point result holds NaN or infinity.
-    NonFinite {
-        /// Index of the point result.
-        index: usize,
-        /// `point`, `surface` or `signed_m`.
-        field: &'static str,
-    },
-    /// An element's mesh is broken.
-    BadMesh {
-        /// GlobalId of the element.
-        element: String,
-        /// Triangle index.
-        triangle: usize,
-        /// What is wrong.
-        what: String,
-    },
-}
-
-impl ReportError {
-    /// Stable error code.
-    pub fn code(&self) -> &'static str {
-        match self {
-            ReportError::BadOption { .. } => "report.bad_option",
-            ReportError::BadTolerance { .. } => "report.bad_tolerance",
-            ReportError::ElementOutOfRange { .. } => "report.element_out_of_range",
-            ReportError::TriangleOutOfRange { .. } => "report.triangle_out_of_range",
-            ReportError::NonFinite { .. } => "report.non_finite",
-            ReportError::BadMesh { .. } => "report.bad_mesh",
-        }
-    }
-}
-
-impl std::fmt::Display for ReportError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            ReportError::BadOption {
-                name,
-                value,
-                expected,
-            } => write!(f, "report option {name} = {value}: must be {expected}"),
-            ReportError::BadTolerance { class, value } => {
-                write!(f, "tolerance for {class} = {value} m: must be a finite number > 0")
-            }
-            ReportError::ElementOutOfRange {
-                index,
-                element,
-                elements,
-            } => write!(
-                f,
-                "point result #{index}: element {element} out of range (model has {elements} elements)"
-            ),
-            ReportError::TriangleOutOfRange {
-                index,
-                element,
-                triangle,
-                triangles,
-            } => write!(
-                f,
-                "point result #{index}: triangle {triangle} out of range (element {element} has {triangles} triangles)"
-            ),
-            ReportError::NonFinite { index, field } => {
-                write!(f, "point result #{index}: {field} is not finite")
-            }
-            ReportError::BadMesh {
-                element,
-                triangle,
-                what,
-            } => write!(f, "element {element}, triangle {triangle}: {what}"),
-        }
-    }
-}
-
-impl std::error::Error for ReportError {}
-
-fn check_options(opts: &ReportOptions) -> Result<(), ReportError> {
-    let positive = |name: &'static str, value: f64| {
-        if value.is_finite() && value > 0.0 {
-            Ok(())
-        } else {
-            Err(ReportError::BadOption {
-                name,
-                value,
-                expected: "a finite number > 0",
-            })
-        }
-    };
-    positive("threshold_m", opts.threshold_m)?;
-    positive("cluster_link_m", opts.cluster_link_m)?;
-    if !(0.0..=1.0).contains(&opts.min_coverage) {
-        return Err(ReportError::BadOption {
-            name: "min_coverage",
-            value: opts.min_coverage,
-            expected: "a share between 0 and 1",
-        });
-    }
-    let t = &opts.tolerances;
-    let tols = std::iter::once(("default_m", t.default_m))
-        .chain(t.by_class.iter().map(|(k, &v)| (k.as_str(), v)));
-    for (class, value) in tols {
-        if !(value.is_finite() && value > 0.0) {
-            return Err(ReportError::BadTolerance {
-                class: class.to_string(),
-                value,
-            });
-        }
-    }
-    Ok(())
-}
-
-fn check_results(model: &Model, results: &[PointResult]) -> Result<(), ReportError> {
-    let finite = |v: V3| v.iter().all(|c| c.is_finite());
-    let bad = results.par_iter().enumerate().find_first(|(_, r)| {
-        !finite(r.point)
-            || !finite(r.surface)
-            || !r.signed_m.is_finite()
-            || r.element.is_some_and(|e| {
-                model
-                    .elements
-                    .get(e as usize)
-                    .is_none_or(|el| r.triangle as usize >= el.mesh.triangles.len())
-            })
-    });
-    let Some((index, r)) = bad else {
-        return Ok(());
-    };
-    let err = if !finite(r.point) {
-        ReportError::NonFinite {
-            index,
-            field: "point",
-        }
-    } else if !finite(r.surface) {
-        ReportError::NonFinite {
-            index,
-            field: "surface",
-        }
-    } else if !r.signed_m.is_finite() {
-        ReportError::NonFinite {
-            index,
-            field: "signed_m",
-        }
-    } else {
-        let e = r.element.unwrap_or(0);
-        match model.elements.get(e as usize) {
-            None => ReportError::ElementOutOfRange {
-                index,
-                element: e,
-                elements: model.elements.len(),
-            },
-            Some(el) => ReportError::TriangleOutOfRange {
-                index,
-                element: el.global_id.clone(),
-                triangle: r.triangle,
-                triangles: el.mesh.triangles.len(),
-            },
-        }
-    };
-    Err(err)
-}
-
 /// Builds the report from per-point results.
 ///
 /// # Panics
@@ -455,9 +258,9 @@ pub fn try_build_with_coverage(
     results: &[PointResult],
     opts: &ReportOptions,
 ) -> Result<(Report, CoverageGrid), ReportError> {
-    check_options(opts)?;
+    error::check_options(opts)?;
     let grid = CoverageGrid::build(model, opts.coverage_cell_m, opts.coverage_radius_m)?;
-    check_results(model, results)?;
+    error::check_results(model, results)?;
     let ne = model.elements.len();
     let tol: Vec<f64> = model
         .elements
@@ -468,27 +271,40 @@ pub fn try_build_with_coverage(
     let cell_all: Vec<AtomicU32> = (0..ncell).map(|_| AtomicU32::new(0)).collect();
     let cell_over: Vec<AtomicU32> = (0..ncell).map(|_| AtomicU32::new(0)).collect();
 
-    // Pass 1, parallel: coverage, per-cell counts, candidates, group sizes.
+    // Pass 1, parallel: home cells, per-cell counts, candidates, group sizes.
+    let homes: Vec<u32> = results
+        .par_iter()
+        .map(|r| {
+            r.element
+                .and_then(|e| grid.home_cell(e, r.triangle, r.surface))
+                .unwrap_or(u32::MAX)
+        })
+        .collect();
+    let plausible =
+        |r: &PointResult, e: u32| r.signed_m.abs() <= COVERAGE_PLAUSIBLE_FACTOR * tol[e as usize];
+    let cell_seen: Vec<AtomicU32> = (0..ncell).map(|_| AtomicU32::new(0)).collect();
+    const CHUNK: usize = 1 << 14;
     let (group_n, cands) = results
-        .par_chunks(1 << 14)
+        .par_chunks(CHUNK)
+        .zip(homes.par_chunks(CHUNK))
         .fold(
             || (vec![0u64; ne + 1], Vec::new()),
-            |(mut n, mut cands), chunk| {
-                for r in chunk {
+            |(mut n, mut cands), (chunk, hs)| {
+                for (r, &h) in chunk.iter().zip(hs) {
                     let a = r.signed_m.abs();
+                    let home = (h != u32::MAX).then_some(h);
                     match r.element {
                         Some(e) => {
                             n[e as usize] += 1;
                             let t = tol[e as usize];
-                            let home = grid.home_cell(e, r.triangle, r.surface);
                             if let Some(h) = home {
                                 cell_all[h as usize].fetch_add(1, Relaxed);
                                 if a > t {
                                     cell_over[h as usize].fetch_add(1, Relaxed);
                                 }
-                            }
-                            if a <= COVERAGE_PLAUSIBLE_FACTOR * t {
-                                grid.mark(e, r.triangle, r.surface);
+                                if plausible(r, e) {
+                                    cell_seen[h as usize].fetch_add(1, Relaxed);
+                                }
                             }
                             if a > t {
                                 cands.push(cluster::Candidate::new(
@@ -517,6 +333,24 @@ pub fn try_build_with_coverage(
                 (n, c)
             },
         );
+
+    // Coverage: the plausible surface points grouped by home cell, then marked cell by cell.
+    let mut offsets = Vec::with_capacity(ncell + 1);
+    offsets.push(0usize);
+    for c in cell_seen {
+        offsets.push(offsets.last().copied().unwrap_or(0) + c.into_inner() as usize);
+    }
+    let mut surfaces = vec![[0.0f64; 3]; offsets[ncell]];
+    let mut fill = offsets.clone();
+    for (r, &h) in results.iter().zip(&homes) {
+        if h != u32::MAX && r.element.is_some_and(|e| plausible(r, e)) {
+            surfaces[fill[h as usize]] = r.surface;
+            fill[h as usize] += 1;
+        }
+    }
+    drop(homes);
+    grid.mark_grouped(&offsets, &surfaces);
+    drop(surfaces);
 
     // Pass 2: signed values grouped by element (last group: unattributed), in input order.
     let mut start = Vec::with_capacity(ne + 2);

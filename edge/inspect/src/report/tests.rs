@@ -763,4 +763,55 @@ fn build_time_10m() {
         rayon::current_num_threads()
     );
     assert_eq!(r.clusters.len(), 1);
+    let t = std::time::Instant::now();
+    let g = CoverageGrid::build(&m, 0.05, 0.05).unwrap();
+    println!(
+        "  grid alone: {} cells, {:.3} s",
+        g.cells().len(),
+        t.elapsed().as_secs_f64()
+    );
+    let t = std::time::Instant::now();
+    let no_radius = ReportOptions {
+        coverage_radius_m: 0.0,
+        ..ReportOptions::default()
+    };
+    let r0 = build(&m, &results, &no_radius);
+    println!(
+        "  build() with radius 0 (home cells only): {:.3} s, coverage {:.2} %",
+        t.elapsed().as_secs_f64(),
+        r0.coverage_pct
+    );
+}
+
+#[test]
+fn grouped_marking_equals_marking_each_point() {
+    let m = model(vec![
+        element("W1", "IfcWall", quad(0.0, 0.0, 2.0, 2.0)),
+        element("W2", "IfcWall", quad(2.0, 0.0, 2.0, 2.0)),
+    ]);
+    let mut rng = Rng(21);
+    let mut results = Vec::new();
+    for e in 0..2 {
+        // Sparse (≈ 1 pt per 4 cells) so that the radius decides most cells.
+        results.extend(scan_quad(
+            &m,
+            e,
+            &mut rng,
+            100.0,
+            |_, _, _| true,
+            |_, _, r| 0.002 * r.gauss(),
+        ));
+    }
+    let (r, grouped) = try_build_with_coverage(&m, &results, &ReportOptions::default()).unwrap();
+    let each = CoverageGrid::build(&m, 0.05, 0.05).unwrap();
+    for p in &results {
+        each.mark(p.element.unwrap(), p.triangle, p.surface);
+    }
+    assert_eq!(grouped.covered(), each.covered());
+    let covered = grouped.covered().iter().filter(|&&c| c).count();
+    assert!(
+        covered > 100 && covered < grouped.cells().len(),
+        "{covered}"
+    );
+    assert!(close(r.elements[0].covered_area_m2, each.covered_area(0)));
 }
