@@ -87,6 +87,13 @@ impl UnionFind {
 }
 
 /// Components of candidates closer than `link` (each a list of candidate indices, in order).
+///
+/// Voxels of side `link / √3` hold points that are all within `link` of each other, so each
+/// voxel is one set from the start. Neighbour voxels (offsets in `-2..=2` per axis but the
+/// corners) are found by a merge walk over the sorted voxel keys, one cursor per `(dx, dy)`
+/// column, instead of hash lookups: translation keeps the lexicographic order, so every
+/// cursor only moves forward. A voxel pair already in one set is skipped; otherwise the first
+/// pair of points closer than `link` joins them.
 pub(crate) fn components(cands: &[Candidate], link: f64) -> Vec<Vec<u32>> {
     let s = link / 3f64.sqrt() * (1.0 - 1e-12);
     let mut keyed: Vec<([i64; 3], u32)> = cands
@@ -95,61 +102,90 @@ pub(crate) fn components(cands: &[Candidate], link: f64) -> Vec<Vec<u32>> {
         .map(|(i, c)| (voxel(c.point, s), i as u32))
         .collect();
     keyed.sort_unstable();
-    let mut voxels: VoxelMap<(u32, u32)> = VoxelMap::default();
-    let mut uf = UnionFind((0..cands.len() as u32).collect());
+    // Union-find over positions in `keyed` (neighbouring voxels are near in memory).
+    let mut uf = UnionFind((0..keyed.len() as u32).collect());
+    let mut keys: Vec<[i64; 3]> = Vec::new();
+    let mut spans: Vec<(u32, u32)> = Vec::new();
     let mut i = 0;
-    let mut spans = Vec::new();
     while i < keyed.len() {
         let mut j = i;
         while j < keyed.len() && keyed[j].0 == keyed[i].0 {
-            uf.union(keyed[i].1, keyed[j].1);
+            uf.0[j] = i as u32;
             j += 1;
         }
-        voxels.insert(keyed[i].0, (i as u32, j as u32));
-        spans.push((keyed[i].0, i, j));
+        keys.push(keyed[i].0);
+        spans.push((i as u32, j as u32));
         i = j;
     }
-    let mut offsets = Vec::new();
-    for dx in -2i64..=2 {
+    let mut cols: Vec<(i64, i64)> = Vec::new();
+    for dx in 0i64..=2 {
         for dy in -2i64..=2 {
-            for dz in -2i64..=2 {
-                let corner = dx.abs() == 2 && dy.abs() == 2 && dz.abs() == 2;
-                if (dx, dy, dz) > (0, 0, 0) && !corner {
-                    offsets.push([dx, dy, dz]);
-                }
+            if dx > 0 || dy > 0 {
+                cols.push((dx, dy));
             }
         }
     }
     let l2 = link * link;
-    for &(k, a0, a1) in &spans {
-        for o in &offsets {
-            let Some(&(b0, b1)) = voxels.get(&[k[0] + o[0], k[1] + o[1], k[2] + o[2]]) else {
-                continue;
-            };
-            let (pa, pb) = (keyed[a0].1, keyed[b0 as usize].1);
-            if uf.find(pa) == uf.find(pb) {
-                continue;
-            }
-            'pairs: for &(_, x) in &keyed[a0..a1] {
-                for &(_, y) in &keyed[b0 as usize..b1 as usize] {
-                    let d = sub(cands[x as usize].point, cands[y as usize].point);
-                    if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < l2 {
-                        uf.union(x, y);
-                        break 'pairs;
-                    }
+    let link_voxels = |uf: &mut UnionFind, a: usize, b: usize| {
+        let (a0, a1) = spans[a];
+        let (b0, b1) = spans[b];
+        if uf.find(a0) == uf.find(b0) {
+            return;
+        }
+        for x in a0..a1 {
+            let px = cands[keyed[x as usize].1 as usize].point;
+            for y in b0..b1 {
+                let d = sub(px, cands[keyed[y as usize].1 as usize].point);
+                if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < l2 {
+                    uf.union(x, y);
+                    return;
                 }
             }
         }
+    };
+    let mut cursor = vec![0usize; cols.len()];
+    for a in 0..keys.len() {
+        let k = keys[a];
+        // Same column, dz = 1, 2.
+        let mut b = a + 1;
+        while b < keys.len() && keys[b][0] == k[0] && keys[b][1] == k[1] && keys[b][2] <= k[2] + 2 {
+            link_voxels(&mut uf, a, b);
+            b += 1;
+        }
+        for (ci, &(dx, dy)) in cols.iter().enumerate() {
+            let target = [k[0] + dx, k[1] + dy, k[2] - 2];
+            let mut b = cursor[ci];
+            while b < keys.len() && keys[b] < target {
+                b += 1;
+            }
+            cursor[ci] = b;
+            while b < keys.len()
+                && keys[b][0] == target[0]
+                && keys[b][1] == target[1]
+                && keys[b][2] <= k[2] + 2
+            {
+                let dz = keys[b][2] - k[2];
+                if !(dx.abs() == 2 && dy.abs() == 2 && dz.abs() == 2) {
+                    link_voxels(&mut uf, a, b);
+                }
+                b += 1;
+            }
+        }
+    }
+    // Group by root, members in candidate order.
+    let mut root_of = vec![0u32; cands.len()];
+    for (pos, &(_, ci)) in keyed.iter().enumerate() {
+        root_of[ci as usize] = uf.find(pos as u32);
     }
     let mut by_root: Vec<Vec<u32>> = Vec::new();
     let mut slot = vec![NONE; cands.len()];
-    for x in 0..cands.len() as u32 {
-        let r = uf.find(x) as usize;
+    for (ci, &r) in root_of.iter().enumerate() {
+        let r = r as usize;
         if slot[r] == NONE {
             slot[r] = by_root.len() as u32;
             by_root.push(Vec::new());
         }
-        by_root[slot[r] as usize].push(x);
+        by_root[slot[r] as usize].push(ci as u32);
     }
     by_root
 }

@@ -284,55 +284,53 @@ pub fn try_build_with_coverage(
         |r: &PointResult, e: u32| r.signed_m.abs() <= COVERAGE_PLAUSIBLE_FACTOR * tol[e as usize];
     let cell_seen: Vec<AtomicU32> = (0..ncell).map(|_| AtomicU32::new(0)).collect();
     const CHUNK: usize = 1 << 14;
-    let (group_n, cands) = results
+    let parts = results
         .par_chunks(CHUNK)
         .zip(homes.par_chunks(CHUNK))
-        .fold(
-            || (vec![0u64; ne + 1], Vec::new()),
-            |(mut n, mut cands), (chunk, hs)| {
-                for (r, &h) in chunk.iter().zip(hs) {
-                    let a = r.signed_m.abs();
-                    let home = (h != u32::MAX).then_some(h);
-                    match r.element {
-                        Some(e) => {
-                            n[e as usize] += 1;
-                            let t = tol[e as usize];
-                            if let Some(h) = home {
-                                cell_all[h as usize].fetch_add(1, Relaxed);
-                                if a > t {
-                                    cell_over[h as usize].fetch_add(1, Relaxed);
-                                }
-                                if plausible(r, e) {
-                                    cell_seen[h as usize].fetch_add(1, Relaxed);
-                                }
-                            }
+        .map(|(chunk, hs)| {
+            let mut n = vec![0u64; ne + 1];
+            let mut cands = Vec::new();
+            for (r, &h) in chunk.iter().zip(hs) {
+                let a = r.signed_m.abs();
+                let home = (h != u32::MAX).then_some(h);
+                match r.element {
+                    Some(e) => {
+                        n[e as usize] += 1;
+                        let t = tol[e as usize];
+                        if let Some(h) = home {
+                            cell_all[h as usize].fetch_add(1, Relaxed);
                             if a > t {
-                                cands.push(cluster::Candidate::new(
-                                    r.point, r.surface, r.signed_m, r.element, home,
-                                ));
+                                cell_over[h as usize].fetch_add(1, Relaxed);
+                            }
+                            if plausible(r, e) {
+                                cell_seen[h as usize].fetch_add(1, Relaxed);
                             }
                         }
-                        None => {
-                            n[ne] += 1;
-                            if a > opts.threshold_m {
-                                cands.push(cluster::Candidate::new(
-                                    r.point, r.surface, r.signed_m, None, None,
-                                ));
-                            }
+                        if a > t {
+                            cands.push(cluster::Candidate::new(
+                                r.point, r.surface, r.signed_m, r.element, home,
+                            ));
+                        }
+                    }
+                    None => {
+                        n[ne] += 1;
+                        if a > opts.threshold_m {
+                            cands.push(cluster::Candidate::new(
+                                r.point, r.surface, r.signed_m, None, None,
+                            ));
                         }
                     }
                 }
-                (n, cands)
-            },
-        )
-        .reduce(
-            || (vec![0u64; ne + 1], Vec::new()),
-            |(mut n, mut c), (n2, c2)| {
-                n.iter_mut().zip(n2).for_each(|(a, b)| *a += b);
-                c.extend(c2);
-                (n, c)
-            },
-        );
+            }
+            (n, cands)
+        })
+        .collect::<Vec<_>>();
+    let mut group_n = vec![0u64; ne + 1];
+    let mut cands = Vec::with_capacity(parts.iter().map(|p| p.1.len()).sum());
+    for (n, c) in parts {
+        group_n.iter_mut().zip(n).for_each(|(a, b)| *a += b);
+        cands.extend(c);
+    }
 
     // Coverage: the plausible surface points grouped by home cell, then marked cell by cell.
     let mut offsets = Vec::with_capacity(ncell + 1);

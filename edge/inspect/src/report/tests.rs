@@ -781,6 +781,22 @@ fn build_time_10m() {
         t.elapsed().as_secs_f64(),
         r0.coverage_pct
     );
+    // Worst case: every point over tolerance (a 20 mm misregistration), one cluster per wall.
+    let shifted: Vec<PointResult> = results
+        .iter()
+        .map(|p| PointResult {
+            signed_m: p.signed_m + 0.020,
+            ..*p
+        })
+        .collect();
+    let t = std::time::Instant::now();
+    let rs = build(&m, &shifted, &ReportOptions::default());
+    println!(
+        "  build() with every point over tolerance: {:.3} s, {} clusters",
+        t.elapsed().as_secs_f64(),
+        rs.clusters.len()
+    );
+    assert_eq!(rs.clusters.len(), 40);
 }
 
 #[test]
@@ -814,4 +830,45 @@ fn grouped_marking_equals_marking_each_point() {
         "{covered}"
     );
     assert!(close(r.elements[0].covered_area_m2, each.covered_area(0)));
+}
+
+proptest! {
+    #[test]
+    fn components_match_brute_force(
+        pts in proptest::collection::vec(proptest::array::uniform3(-0.3f64..0.3), 1..120),
+        link in 0.02f64..0.2,
+    ) {
+        let cands: Vec<_> = pts
+            .iter()
+            .map(|&p| cluster::Candidate::new(p, p, 0.1, None, None))
+            .collect();
+        let mut got: Vec<Vec<u32>> = cluster::components(&cands, link);
+        // Brute force: label propagation over all pairs.
+        let n = pts.len();
+        let mut label: Vec<usize> = (0..n).collect();
+        loop {
+            let mut changed = false;
+            for a in 0..n {
+                for b in 0..n {
+                    if norm(sub(pts[a], pts[b])) < link && label[b] < label[a] {
+                        label[a] = label[b];
+                        changed = true;
+                    }
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        let mut want: Vec<Vec<u32>> = Vec::new();
+        for l in 0..n {
+            let g: Vec<u32> = (0..n).filter(|&i| label[i] == l).map(|i| i as u32).collect();
+            if !g.is_empty() {
+                want.push(g);
+            }
+        }
+        got.sort();
+        want.sort();
+        prop_assert_eq!(got, want);
+    }
 }
