@@ -2,9 +2,9 @@
 //!
 //! Candidates are the points with `|signed|` above their element's tolerance (unattributed
 //! points: above the global threshold). Two candidates closer than `cluster_link_m` are
-//! linked; the components (union-find over a voxel hash of side `link / √3`, so that all points
-//! of one voxel are linked without a test, and voxel pairs already joined are skipped) are the
-//! clusters. A component is reported when
+//! linked; the components (union-find over voxels of side `link / √3`, so that all points of
+//! one voxel are linked without a test, and voxel pairs already joined are skipped; see
+//! `components`) are the clusters. A component is reported when
 //!
 //! * it has at least `cluster_min_points` points,
 //! * its area is at least [`MIN_CLUSTER_AREA_M2`], and

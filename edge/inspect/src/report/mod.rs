@@ -18,6 +18,16 @@
 //!   area and centroid, largest area first.
 //!
 //! `report.json` is [`to_json`]: serde's field order, which is the declaration order here.
+//!
+//! Bad input (options, tolerances, out-of-range element or triangle indices, NaN, broken
+//! meshes) is a [`ReportError`] from [`try_build`] naming what and where; [`build`] panics
+//! with that message. [`try_build_with_coverage`] also returns the [`CoverageGrid`] (cells and
+//! covered flags) for renderers.
+//!
+//! Cost: one parallel pass over the results (home cell, counts, candidates), coverage marked
+//! once per home cell, one grouped copy of the signed values for exact per-element p95s, and
+//! clustering of the candidates only. `cargo test -p eds-inspect --release --lib
+//! report::tests::build_time_10m -- --ignored --nocapture` times 10 M results.
 
 pub mod cluster;
 pub mod coverage;
