@@ -763,4 +763,112 @@ fn build_time_10m() {
         rayon::current_num_threads()
     );
     assert_eq!(r.clusters.len(), 1);
+    let t = std::time::Instant::now();
+    let g = CoverageGrid::build(&m, 0.05, 0.05).unwrap();
+    println!(
+        "  grid alone: {} cells, {:.3} s",
+        g.cells().len(),
+        t.elapsed().as_secs_f64()
+    );
+    let t = std::time::Instant::now();
+    let no_radius = ReportOptions {
+        coverage_radius_m: 0.0,
+        ..ReportOptions::default()
+    };
+    let r0 = build(&m, &results, &no_radius);
+    println!(
+        "  build() with radius 0 (home cells only): {:.3} s, coverage {:.2} %",
+        t.elapsed().as_secs_f64(),
+        r0.coverage_pct
+    );
+    // Worst case: every point over tolerance (a 20 mm misregistration), one cluster per wall.
+    let shifted: Vec<PointResult> = results
+        .iter()
+        .map(|p| PointResult {
+            signed_m: p.signed_m + 0.020,
+            ..*p
+        })
+        .collect();
+    let t = std::time::Instant::now();
+    let rs = build(&m, &shifted, &ReportOptions::default());
+    println!(
+        "  build() with every point over tolerance: {:.3} s, {} clusters",
+        t.elapsed().as_secs_f64(),
+        rs.clusters.len()
+    );
+    assert_eq!(rs.clusters.len(), 40);
+}
+
+#[test]
+fn grouped_marking_equals_marking_each_point() {
+    let m = model(vec![
+        element("W1", "IfcWall", quad(0.0, 0.0, 2.0, 2.0)),
+        element("W2", "IfcWall", quad(2.0, 0.0, 2.0, 2.0)),
+    ]);
+    let mut rng = Rng(21);
+    let mut results = Vec::new();
+    for e in 0..2 {
+        // Sparse (≈ 1 pt per 4 cells) so that the radius decides most cells.
+        results.extend(scan_quad(
+            &m,
+            e,
+            &mut rng,
+            100.0,
+            |_, _, _| true,
+            |_, _, r| 0.002 * r.gauss(),
+        ));
+    }
+    let (r, grouped) = try_build_with_coverage(&m, &results, &ReportOptions::default()).unwrap();
+    let each = CoverageGrid::build(&m, 0.05, 0.05).unwrap();
+    for p in &results {
+        each.mark(p.element.unwrap(), p.triangle, p.surface);
+    }
+    assert_eq!(grouped.covered(), each.covered());
+    let covered = grouped.covered().iter().filter(|&&c| c).count();
+    assert!(
+        covered > 100 && covered < grouped.cells().len(),
+        "{covered}"
+    );
+    assert!(close(r.elements[0].covered_area_m2, each.covered_area(0)));
+}
+
+proptest! {
+    #[test]
+    fn components_match_brute_force(
+        pts in proptest::collection::vec(proptest::array::uniform3(-0.3f64..0.3), 1..120),
+        link in 0.02f64..0.2,
+    ) {
+        let cands: Vec<_> = pts
+            .iter()
+            .map(|&p| cluster::Candidate::new(p, p, 0.1, None, None))
+            .collect();
+        let mut got: Vec<Vec<u32>> = cluster::components(&cands, link);
+        // Brute force: label propagation over all pairs.
+        let n = pts.len();
+        let mut label: Vec<usize> = (0..n).collect();
+        loop {
+            let mut changed = false;
+            for a in 0..n {
+                for b in 0..n {
+                    if norm(sub(pts[a], pts[b])) < link && label[b] < label[a] {
+                        label[a] = label[b];
+                        changed = true;
+                    }
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        let mut want: Vec<Vec<u32>> = Vec::new();
+        for l in 0..n {
+            let g: Vec<u32> = (0..n).filter(|&i| label[i] == l).map(|i| i as u32).collect();
+            if !g.is_empty() {
+                want.push(g);
+            }
+        }
+        got.sort();
+        want.sort();
+        prop_assert_eq!(got, want);
+    }
 }
