@@ -754,3 +754,72 @@ fn tls_defaults_are_the_documented_ones() {
     assert_eq!(scanner::elevations(0.1).len(), 1501);
     assert_eq!(scanner::azimuth_count(0.1), 3600);
 }
+
+mod props {
+    use super::super::defect::{closest_on_triangle, disk_polygon_area, Rotation};
+    use crate::geom::{cross, dot, norm, normalize, sub, V3};
+    use proptest::prelude::*;
+
+    fn v3() -> impl Strategy<Value = V3> {
+        [-5.0..5.0f64, -5.0..5.0f64, -5.0..5.0f64]
+    }
+
+    proptest! {
+        #[test]
+        fn disk_triangle_area_is_bounded_and_exact_at_the_extremes(
+            a in [-3.0..3.0f64, -3.0..3.0f64],
+            b in [-3.0..3.0f64, -3.0..3.0f64],
+            c in [-3.0..3.0f64, -3.0..3.0f64],
+            r in 0.01..4.0f64,
+        ) {
+            let tri = [a, b, c];
+            let tri_area = 0.5 * ((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]));
+            let got = disk_polygon_area(&tri, r);
+            // Same orientation as the triangle, never more than either shape.
+            prop_assert!(got * tri_area >= -1e-12);
+            prop_assert!(got.abs() <= tri_area.abs() + 1e-9);
+            prop_assert!(got.abs() <= std::f64::consts::PI * r * r + 1e-9);
+            let far = tri.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f64::max);
+            let whole = disk_polygon_area(&tri, far * 1.001 + 1e-9);
+            prop_assert!((whole - tri_area).abs() < 1e-9);
+            // Growing the disk never shrinks the intersection.
+            prop_assert!(disk_polygon_area(&tri, r * 1.1).abs() >= got.abs() - 1e-12);
+        }
+
+        #[test]
+        fn tilt_rotation_is_rigid_and_fixes_its_axis(
+            p in v3(), q in v3(), pivot in v3(),
+            ax in -1.0..1.0f64, ay in -1.0..1.0f64, theta in -0.5..0.5f64,
+        ) {
+            prop_assume!(ax.hypot(ay) > 1e-3);
+            let axis = normalize([ax, ay, 0.0]);
+            let rot = Rotation { pivot, axis, cos: theta.cos(), sin: theta.sin() };
+            let (p2, q2) = (rot.apply(p), rot.apply(q));
+            prop_assert!((norm(sub(p2, q2)) - norm(sub(p, q))).abs() < 1e-9);
+            let on_axis = [pivot[0] + 2.0 * axis[0], pivot[1] + 2.0 * axis[1], pivot[2]];
+            prop_assert!(norm(sub(rot.apply(on_axis), on_axis)) < 1e-12);
+            // The height above the pivot of a point straight above it becomes h·cos θ.
+            let top = [pivot[0], pivot[1], pivot[2] + 3.0];
+            prop_assert!((rot.apply(top)[2] - pivot[2] - 3.0 * theta.cos()).abs() < 1e-12);
+        }
+
+        #[test]
+        fn closest_point_on_triangle_is_no_farther_than_any_triangle_point(
+            p in v3(), a in v3(), b in v3(), c in v3(),
+            u in 0.0..1.0f64, v in 0.0..1.0f64,
+        ) {
+            prop_assume!(norm(cross(sub(b, a), sub(c, a))) > 1e-3);
+            let q = closest_on_triangle(p, a, b, c);
+            let (u, v) = if u + v > 1.0 { (1.0 - u, 1.0 - v) } else { (u, v) };
+            let s = [
+                a[0] + u * (b[0] - a[0]) + v * (c[0] - a[0]),
+                a[1] + u * (b[1] - a[1]) + v * (c[1] - a[1]),
+                a[2] + u * (b[2] - a[2]) + v * (c[2] - a[2]),
+            ];
+            prop_assert!(norm(sub(q, p)) <= norm(sub(s, p)) + 1e-9);
+            // q lies in the triangle's plane.
+            let n = normalize(cross(sub(b, a), sub(c, a)));
+            prop_assert!(dot(sub(q, a), n).abs() < 1e-9);
+        }
+    }
+}
