@@ -190,6 +190,8 @@ pub struct Outcome {
     pub scan_points: u64,
     /// Points with no design surface within the attribution distance.
     pub unattributed: u64,
+    /// Points nearest an element outside the filter's selection (not reported).
+    pub outside_selection: u64,
     /// Elements inspected.
     pub elements: usize,
     /// Triangles indexed.
@@ -281,9 +283,48 @@ pub fn file_blake3(path: &Path) -> Result<String, InspectError> {
     Ok(h.finalize().to_hex().to_string())
 }
 
+/// The whole design model and the part of it under inspection. Points are attributed against
+/// the whole model (so a scanned ceiling of the storey above is not read as a deviation of
+/// the wall below it); only the selected elements are reported.
+#[derive(Debug)]
+pub struct Design {
+    /// Every element of the file.
+    pub full: Model,
+    /// The elements the filter selects, in file order.
+    pub selected: Model,
+    /// For each element of `full`, its index in `selected`.
+    pub to_selected: Vec<Option<u32>>,
+    /// For each element of `selected`, its index in `full`.
+    pub to_full: Vec<usize>,
+}
+
+/// Loads the design and applies the filter; an empty selection is an error naming what exists.
+pub fn load_design(path: &Path, filter: &Filter) -> Result<Design, InspectError> {
+    let full = ifc::load(path).map_err(|e| InspectError::Input(e.to_string()))?;
+    let selected = load_model_from(full.clone(), path, filter)?;
+    let mut to_selected = vec![None; full.elements.len()];
+    let mut to_full = Vec::with_capacity(selected.elements.len());
+    for (i, e) in full.elements.iter().enumerate() {
+        if filter.accepts(e) {
+            to_selected[i] = Some(to_full.len() as u32);
+            to_full.push(i);
+        }
+    }
+    Ok(Design {
+        full,
+        selected,
+        to_selected,
+        to_full,
+    })
+}
+
 /// Loads and filters the design model; an empty selection is an error naming what exists.
 pub fn load_model(path: &Path, filter: &Filter) -> Result<Model, InspectError> {
-    let mut model = ifc::load(path).map_err(|e| InspectError::Input(e.to_string()))?;
+    let model = ifc::load(path).map_err(|e| InspectError::Input(e.to_string()))?;
+    load_model_from(model, path, filter)
+}
+
+fn load_model_from(mut model: Model, path: &Path, filter: &Filter) -> Result<Model, InspectError> {
     let all_storeys: Vec<String> = {
         let mut s: Vec<String> = model.elements.iter().filter_map(|e| e.storey.clone()).collect();
         s.sort();
@@ -310,8 +351,8 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     let mut timings = Timings::default();
 
     let t = Instant::now();
-    let model = match (&cfg.reference, &cfg.ifc_path) {
-        (_, Some(p)) => Some(load_model(p, &cfg.filter)?),
+    let design = match (&cfg.reference, &cfg.ifc_path) {
+        (_, Some(p)) => Some(load_design(p, &cfg.filter)?),
         (Reference::Ifc, None) => {
             return Err(InspectError::Input("ifc_path is required when reference mode is \"ifc\"".into()))
         }
@@ -338,7 +379,7 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     timings.read_scan_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let design_index = model.as_ref().map(DesignIndex::build);
+    let design_index = design.as_ref().map(|d| DesignIndex::build(&d.full));
     let baseline_index = match (&cfg.reference, baseline_points) {
         (Reference::Baseline { options, .. }, Some(b)) => Some(BaselineIndex::build(&b, options.clone())),
         _ => None,
@@ -355,23 +396,37 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     timings.registration_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let results = deviations(cfg, &points, design_index.as_ref(), baseline_index.as_ref());
+    let mut results = deviations(cfg, &points, design_index.as_ref(), baseline_index.as_ref());
+    let mut outside_selection = 0u64;
+    if let Some(d) = design.as_ref() {
+        // Full-model element indices → the selection's; points on unselected elements drop out.
+        for r in &mut results {
+            if let Some(e) = r.element {
+                r.element = d.to_selected[e as usize];
+                if r.element.is_none() {
+                    outside_selection += 1;
+                    r.signed_m = 0.0;
+                    r.triangle = 0;
+                }
+            }
+        }
+    }
     timings.deviation_s = t.elapsed().as_secs_f64();
-    let unattributed = results.iter().filter(|r| r.element.is_none()).count() as u64;
+    let unattributed = results.iter().filter(|r| r.element.is_none()).count() as u64 - outside_selection;
 
     let t = Instant::now();
     let empty = Model::default();
-    let m = model.as_ref().unwrap_or(&empty);
+    let m = design.as_ref().map_or(&empty, |d| &d.selected);
     let mut report = report::build(m, &results, &cfg.report);
     report.registration = registration;
-    if let Some(index) = design_index.as_ref() {
-        mark_missing(&mut report, index, m, &stations, cfg.max_range_m);
+    if let (Some(index), Some(d)) = (design_index.as_ref(), design.as_ref()) {
+        mark_missing(&mut report, index, d, &stations, cfg.max_range_m);
     }
     report.metadata = Some(Metadata {
         timestamp: cfg.timestamp.clone(),
         sensor_serial: cfg.sensor_serial.clone(),
         ifc_file: cfg.ifc_path.as_ref().map(|p| file_name(p)).unwrap_or_default(),
-        ifc_blake3: model.as_ref().map(|m| m.file_blake3.clone()).unwrap_or_default(),
+        ifc_blake3: design.as_ref().map(|d| d.full.file_blake3.clone()).unwrap_or_default(),
         scan_file: file_name(&cfg.scan_path),
         scan_blake3,
         software_version: cfg.software_version.clone(),
@@ -393,6 +448,7 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
         timings,
         scan_points: points.len() as u64,
         unattributed,
+        outside_selection,
         elements: m.elements.len(),
         triangles: design_index.as_ref().map_or(0, |d| d.triangle_count()),
     })
@@ -485,7 +541,7 @@ fn register_scan(
 }
 
 /// An element nobody scanned although a station would have seen most of it is `missing`.
-fn mark_missing(report: &mut Report, index: &DesignIndex, model: &Model, stations: &[V3], max_range_m: f64) {
+fn mark_missing(report: &mut Report, index: &DesignIndex, design: &Design, stations: &[V3], max_range_m: f64) {
     if stations.is_empty() {
         return;
     }
@@ -493,7 +549,7 @@ fn mark_missing(report: &mut Report, index: &DesignIndex, model: &Model, station
         if e.verdict != "not_scanned" {
             continue;
         }
-        let vis = expected_visibility(index, model, ei, stations, max_range_m);
+        let vis = expected_visibility(index, &design.full, design.to_full[ei], stations, max_range_m);
         e.expected_visible_pct = Some(vis * 100.0);
         if vis >= 0.5 {
             e.verdict = "missing";

@@ -458,6 +458,7 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             "point_count": r.point_count,
             "scan_points": outcome.scan_points,
             "unattributed": outcome.unattributed,
+            "outside_selection": outcome.outside_selection,
             "elements": outcome.elements,
             "failed": failed,
             "clusters": r.clusters.len(),
@@ -468,8 +469,8 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         println!("{v}");
     } else {
         println!(
-            "inspected {} elements ({} triangles) with {} scan points ({} unattributed) in {:.1} s",
-            outcome.elements, outcome.triangles, outcome.scan_points, outcome.unattributed, outcome.timings.total_s
+            "inspected {} elements ({} triangles in the model) with {} scan points ({} on unselected elements, {} clutter) in {:.1} s",
+            outcome.elements, outcome.triangles, outcome.scan_points, outcome.outside_selection, outcome.unattributed, outcome.timings.total_s
         );
         println!(
             "compliant {:.1} % within {} mm, coverage {:.1} %, max {:.1} mm, mean {:.2} mm, {} anomaly clusters",
@@ -522,9 +523,9 @@ fn sign_report(
         entry.blobs.push((name, ty.to_owned(), content));
     }
     if let (Some(path), Some(meta)) = (&cfg.ifc_path, &r.metadata) {
-        if let Some(h) = &meta.ifc_blake3 {
+        if !meta.ifc_blake3.is_empty() {
             let mut b = [0u8; 32];
-            hex::decode_to_slice(h, &mut b)?;
+            hex::decode_to_slice(&meta.ifc_blake3, &mut b)?;
             entry.reference_model = Some(ReferenceModel {
                 name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
                 blake3: b,
@@ -592,11 +593,12 @@ fn read_defects(path: &Path) -> Result<Vec<Defect>> {
 }
 
 fn simulate(a: SimulateArgs) -> Result<ExitCode> {
+    // The whole building is the scene (occlusion, ceilings); --storey places the stations.
     let filter = Filter {
         storeys: a.storey.clone(),
         ..Filter::default()
     };
-    let design = pipeline::load_model(&a.ifc, &filter).map_err(|e| anyhow!("{e}"))?;
+    let design = pipeline::load_design(&a.ifc, &filter).map_err(|e| anyhow!("{e}"))?.full;
     let defects = match &a.defects {
         Some(p) => read_defects(p)?,
         None => Vec::new(),
@@ -609,7 +611,7 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
             | Defect::Missing { element } => element,
         };
         if design.by_global_id(id).is_none() {
-            bail!("defect on element {id}: no such GlobalId among the {} selected elements", design.elements.len());
+            bail!("defect on element {id}: no element of {} has that GlobalId", a.ifc.display());
         }
     }
     let built = sim::as_built(&design, &defects);
@@ -632,7 +634,7 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
     let s = sim::simulate(&design, &scene, &cfg, &defects);
     let file = std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let mut w = BufWriter::new(file);
-    eds_inspect::scan::write_ply(&mut w, &s.points).with_context(|| format!("{}", a.out.display()))?;
+    eds_inspect::scan::write_ply_with_stations(&mut w, &s.points, &stations).with_context(|| format!("{}", a.out.display()))?;
     drop(w);
     if let Some(tp) = &a.truth {
         let truth = serde_json::json!({

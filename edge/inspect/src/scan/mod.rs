@@ -26,7 +26,7 @@ mod xyz;
 pub use error::{Position, ScanError};
 pub use io::ScalarType;
 pub use lzf::{decompress as lzf_decompress, LzfError};
-pub use write::write_ply;
+pub use write::{write_ply, write_ply_with_stations};
 
 use std::fmt;
 use std::fs::File;

@@ -23,8 +23,18 @@ const CHUNK_POINTS: usize = 1 << 16;
 
 /// Writes `points` as a binary little-endian PLY with `double x y z`.
 pub fn write_ply(out: &mut dyn Write, points: &[[f64; 3]]) -> io::Result<()> {
+    write_ply_with_stations(out, points, &[])
+}
+
+/// [`write_ply`] with the scanner positions as `comment station X Y Z` header lines (after
+/// `comment eds-inspect`), which the reader returns in [`crate::scan::ScanHeader::stations`].
+pub fn write_ply_with_stations(out: &mut dyn Write, points: &[[f64; 3]], stations: &[[f64; 3]]) -> io::Result<()> {
+    let comments: String = stations
+        .iter()
+        .map(|s| format!("comment station {} {} {}\n", s[0], s[1], s[2]))
+        .collect();
     let header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment eds-inspect\nelement vertex {}\n\
+        "ply\nformat binary_little_endian 1.0\ncomment eds-inspect\n{comments}element vertex {}\n\
          property double x\nproperty double y\nproperty double z\nend_header\n",
         points.len()
     );
@@ -53,6 +63,16 @@ mod tests {
         let mut pts = Vec::new();
         while r.next_chunk(&mut pts, 1000).unwrap() > 0 {}
         (r, pts)
+    }
+
+    #[test]
+    fn stations_round_trip_through_the_header() {
+        let mut bytes = Vec::new();
+        let st = [[1.5, -2.25, 1.5], [10.0, 3.0, 4.125]];
+        super::write_ply_with_stations(&mut bytes, &[[0.0, 1.0, 2.0]], &st).unwrap();
+        let (r, pts) = read_back(bytes);
+        assert_eq!(r.header().stations, st.to_vec());
+        assert_eq!(pts.len(), 1);
     }
 
     #[test]
