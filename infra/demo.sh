@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The main job on embedded defaults, no server to set up: create a device key, append signed
-# records with blobs to a local sled ledger, export an evidence bundle and verify it offline as a
+# The main job on embedded defaults, no server to set up: create a device key, simulate a laser
+# scan of a real IFC house, inspect it against the design and sign the report (report.json,
+# heatmap.png, plan.png, points.json) into a local sled ledger, export an evidence bundle and verify it offline as a
 # regulator would; then push the ledger to a local ingest (eds-cloud on a local WORM directory,
 # 127.0.0.1, stopped at the end), fetch the stored chain back as a bundle and verify that too. Usage: bash infra/demo.sh [OUT_DIR]   (default target/demo)
 set -euo pipefail
@@ -18,19 +19,36 @@ echo "== key"
 $eds keygen --out "$out/device.key"
 pubkey=$(cat "$out/device.key.pub")
 
-echo "== inspection outputs to sign"
-cat > "$out/report.json" <<JSON
-{"compliant_pct": 97.4, "max_deviation_mm": 8.9, "mean_deviation_mm": 1.7, "point_count": 120000, "threshold_mm": 10.0}
-JSON
-printf '{"points":[[0.0,0.0,0.0,1.2]]}\n' > "$out/points.json"
-model=../shared/data/ifc/AC20-FZK-Haus.ifc
-model_args=()
-[ -f "$model" ] && model_args=(--reference-model "$model")
+model=${EDS_SHARED_DATA:-../shared/data}/ifc/AC20-FZK-Haus.ifc
+[ -f "$model" ] || { echo "demo: $model not found (set EDS_SHARED_DATA to the shared data folder)" >&2; exit 2; }
 
-echo "== ledger appends (each returns once durable)"
+echo "== ledger: mission start"
 $eds ledger append --db "$out/ledger" --key "$out/device.key" --device-id demo-01 --kind mission_start
-$eds ledger append --db "$out/ledger" --key "$out/device.key" --device-id demo-01 --kind report \
-  --sensor-serial "LIVOX-MID360 4711" "${model_args[@]}" --blob "$out/report.json" --blob "$out/points.json"
+
+echo "== a simulated laser scan of the FZK-Haus ground floor, one wall left unbuilt"
+cat > "$out/defects.toml" <<TOML
+[[defect]]
+kind = "missing"
+element = "2XPyKWY018sA1ygZKgQPtU"
+TOML
+$eds inspect simulate --ifc "$model" --storey Erdgeschoss --step-deg 0.3 --defects "$out/defects.toml" \
+  --truth "$out/truth.json" --out "$out/scan.ply"
+
+echo "== inspect it against the IFC and sign the report into the ledger"
+cat > "$out/inspect.toml" <<TOML
+ifc_path = "$(cd "$(dirname "$model")" && pwd)/$(basename "$model")"
+scan_path = "scan.ply"
+sensor_serial = "SIM-TLS 0001"
+[filter]
+storeys = ["Erdgeschoss"]
+[output]
+dir = "inspection"
+TOML
+rc=0
+$eds inspect scan --config "$out/inspect.toml" --ledger "$out/ledger" --key "$out/device.key" --device-id demo-01 || rc=$?
+[ "$rc" -le 1 ] || exit "$rc"   # 1 = an element failed (the missing wall): the report is still written and signed
+echo "report: $out/inspection/report.json, images: $out/inspection/heatmap.png, plan.png"
+
 $eds ledger append --db "$out/ledger" --key "$out/device.key" --device-id demo-01 --kind mission_end
 $eds ledger verify --db "$out/ledger"
 

@@ -68,7 +68,13 @@ fn surface_points(model: &Model, n: usize, offset_m: f64, seed: u64) -> Vec<V3> 
                 u = 1.0 - u;
                 v = 1.0 - v;
             }
-            let p = add(a, add(scale(eds_inspect::geom::sub(b, a), u), scale(eds_inspect::geom::sub(c, a), v)));
+            let p = add(
+                a,
+                add(
+                    scale(eds_inspect::geom::sub(b, a), u),
+                    scale(eds_inspect::geom::sub(c, a), v),
+                ),
+            );
             add(p, scale(nrm, (rng.unit() * 2.0 - 1.0) * offset_m))
         })
         .collect()
@@ -115,7 +121,10 @@ fn peer(kind: &str, dir: &Path) -> Option<Value> {
     if !out.status.success() {
         println!(
             "  PEER FAILED ({kind}): {}",
-            String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
         );
         return None;
     }
@@ -135,10 +144,13 @@ fn best_of<T>(runs: usize, mut f: impl FnMut() -> T) -> (f64, T) {
 }
 
 fn bench_distance(quick: bool) {
-    println!("\n## deviation, IFC mode: signed point-to-mesh vs Open3D RaycastingScene.compute_distance");
+    println!(
+        "\n## deviation, IFC mode: signed point-to-mesh vs Open3D RaycastingScene.compute_distance"
+    );
     let n = if quick { 100_000 } else { 1_000_000 };
     for file in ["AC20-FZK-Haus.ifc", "duplex.ifc"] {
-        let model = eds_inspect::ifc::load(&shared_data().join("ifc").join(file)).expect("load IFC");
+        let model =
+            eds_inspect::ifc::load(&shared_data().join("ifc").join(file)).expect("load IFC");
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path();
         let queries = surface_points(&model, n, 0.05, 7);
@@ -179,7 +191,8 @@ fn bench_distance(quick: bool) {
 fn bench_baseline(quick: bool) {
     println!("\n## deviation, baseline mode: k-d tree nearest neighbour vs scipy cKDTree.query(workers=-1)");
     let n = if quick { 100_000 } else { 1_000_000 };
-    let model = eds_inspect::ifc::load(&shared_data().join("ifc/AC20-FZK-Haus.ifc")).expect("load IFC");
+    let model =
+        eds_inspect::ifc::load(&shared_data().join("ifc/AC20-FZK-Haus.ifc")).expect("load IFC");
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let baseline = surface_points(&model, n, 0.0, 11);
@@ -242,7 +255,10 @@ fn timed(cmd: &mut Command) -> (f64, u64, String) {
     );
     let rss = stderr
         .lines()
-        .find_map(|l| l.trim().strip_prefix("Maximum resident set size (kbytes): "))
+        .find_map(|l| {
+            l.trim()
+                .strip_prefix("Maximum resident set size (kbytes): ")
+        })
         .and_then(|v| v.trim().parse().ok())
         .unwrap_or(0);
     (wall, rss, String::from_utf8_lossy(&out.stdout).into_owned())

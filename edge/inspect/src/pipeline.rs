@@ -12,7 +12,10 @@ use crate::geom::V3;
 use crate::model::{Filter, Model};
 use crate::register::{self, ControlPair, IcpOptions, Transform};
 use crate::render::{self, RenderOptions};
-use crate::report::{self, IcpReport, Metadata, PointResult, RegistrationReport, Report, ReportOptions, TransformReport};
+use crate::report::{
+    self, IcpReport, Metadata, PointResult, RegistrationReport, Report, ReportOptions,
+    TransformReport,
+};
 use crate::{ifc, scan};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -207,7 +210,13 @@ pub fn read_points(path: &Path) -> Result<Vec<V3>, InspectError> {
 pub fn read_scan(path: &Path) -> Result<(Vec<V3>, Vec<V3>), InspectError> {
     let mut reader = scan::open(path).map_err(|e| InspectError::Input(e.to_string()))?;
     let stations = reader.header().stations.clone();
-    let mut out: Vec<V3> = Vec::with_capacity(reader.header().declared_points.unwrap_or(0).min(200_000_000) as usize);
+    let mut out: Vec<V3> = Vec::with_capacity(
+        reader
+            .header()
+            .declared_points
+            .unwrap_or(0)
+            .min(200_000_000) as usize,
+    );
     let mut chunk = Vec::with_capacity(65_536);
     loop {
         chunk.clear();
@@ -224,7 +233,13 @@ pub fn read_scan(path: &Path) -> Result<(Vec<V3>, Vec<V3>), InspectError> {
 
 /// Share (0..1) of element `ei`'s design surface that at least one station would see within
 /// `max_range_m`, unobstructed by the design: what an empty element should have shown.
-pub fn expected_visibility(index: &DesignIndex, model: &Model, ei: usize, stations: &[V3], max_range_m: f64) -> f64 {
+pub fn expected_visibility(
+    index: &DesignIndex,
+    model: &Model,
+    ei: usize,
+    stations: &[V3],
+    max_range_m: f64,
+) -> f64 {
     const SAMPLES: f64 = 400.0;
     let mesh = &model.elements[ei].mesh;
     let area = mesh.area();
@@ -239,14 +254,20 @@ pub fn expected_visibility(index: &DesignIndex, model: &Model, ei: usize, statio
         let normal = mesh.normal(t);
         for k in 0..n {
             // Low-discrepancy points in the triangle (R2 sequence folded into the simplex).
-            let (mut u, mut v) = ((0.5 + k as f64 * 0.754_877_666) % 1.0, (0.5 + k as f64 * 0.569_840_291) % 1.0);
+            let (mut u, mut v) = (
+                (0.5 + k as f64 * 0.754_877_666) % 1.0,
+                (0.5 + k as f64 * 0.569_840_291) % 1.0,
+            );
             if u + v > 1.0 {
                 u = 1.0 - u;
                 v = 1.0 - v;
             }
             let q = crate::geom::add(
                 p0,
-                crate::geom::add(crate::geom::scale(crate::geom::sub(p1, p0), u), crate::geom::scale(crate::geom::sub(p2, p0), v)),
+                crate::geom::add(
+                    crate::geom::scale(crate::geom::sub(p1, p0), u),
+                    crate::geom::scale(crate::geom::sub(p2, p0), v),
+                ),
             );
             let w = a / n as f64;
             total += w;
@@ -276,7 +297,8 @@ pub fn expected_visibility(index: &DesignIndex, model: &Model, ei: usize, statio
 
 /// BLAKE3 of a file, lowercase hex.
 pub fn file_blake3(path: &Path) -> Result<String, InspectError> {
-    let f = std::fs::File::open(path).map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
+    let f = std::fs::File::open(path)
+        .map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
     let mut h = blake3::Hasher::new();
     h.update_reader(f)
         .map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
@@ -326,7 +348,11 @@ pub fn load_model(path: &Path, filter: &Filter) -> Result<Model, InspectError> {
 
 fn load_model_from(mut model: Model, path: &Path, filter: &Filter) -> Result<Model, InspectError> {
     let all_storeys: Vec<String> = {
-        let mut s: Vec<String> = model.elements.iter().filter_map(|e| e.storey.clone()).collect();
+        let mut s: Vec<String> = model
+            .elements
+            .iter()
+            .filter_map(|e| e.storey.clone())
+            .collect();
         s.sort();
         s.dedup();
         s
@@ -354,7 +380,9 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     let design = match (&cfg.reference, &cfg.ifc_path) {
         (_, Some(p)) => Some(load_design(p, &cfg.filter)?),
         (Reference::Ifc, None) => {
-            return Err(InspectError::Input("ifc_path is required when reference mode is \"ifc\"".into()))
+            return Err(InspectError::Input(
+                "ifc_path is required when reference mode is \"ifc\"".into(),
+            ))
         }
         (Reference::Baseline { .. }, None) => None,
     };
@@ -363,13 +391,19 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     let t = Instant::now();
     let (mut points, header_stations) = read_scan(&cfg.scan_path)?;
     if points.is_empty() {
-        return Err(InspectError::Input(format!("{}: the scan holds no point", cfg.scan_path.display())));
+        return Err(InspectError::Input(format!(
+            "{}: the scan holds no point",
+            cfg.scan_path.display()
+        )));
     }
     let baseline_points = match &cfg.reference {
         Reference::Baseline { path, .. } => {
             let b = read_points(path)?;
             if b.is_empty() {
-                return Err(InspectError::Input(format!("{}: the baseline scan holds no point", path.display())));
+                return Err(InspectError::Input(format!(
+                    "{}: the baseline scan holds no point",
+                    path.display()
+                )));
             }
             Some(b)
         }
@@ -381,7 +415,9 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     let t = Instant::now();
     let design_index = design.as_ref().map(|d| DesignIndex::build(&d.full));
     let baseline_index = match (&cfg.reference, baseline_points) {
-        (Reference::Baseline { options, .. }, Some(b)) => Some(BaselineIndex::build(&b, options.clone())),
+        (Reference::Baseline { options, .. }, Some(b)) => {
+            Some(BaselineIndex::build(&b, options.clone()))
+        }
         _ => None,
     };
     timings.index_s = t.elapsed().as_secs_f64();
@@ -389,7 +425,10 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     let t = Instant::now();
     let (registration, transform) = register_scan(cfg, &mut points, design_index.as_ref())?;
     let stations: Vec<V3> = if cfg.stations.is_empty() {
-        header_stations.iter().map(|s| transform.apply(*s)).collect()
+        header_stations
+            .iter()
+            .map(|s| transform.apply(*s))
+            .collect()
     } else {
         cfg.stations.clone()
     };
@@ -405,14 +444,16 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
                 r.element = d.to_selected[e as usize];
                 if r.element.is_none() {
                     outside_selection += 1;
-                    r.signed_m = 0.0;
-                    r.triangle = 0;
+                    r.triangle = u32::MAX;
                 }
             }
         }
+        if outside_selection > 0 {
+            results.retain(|r| r.triangle != u32::MAX);
+        }
     }
     timings.deviation_s = t.elapsed().as_secs_f64();
-    let unattributed = results.iter().filter(|r| r.element.is_none()).count() as u64 - outside_selection;
+    let unattributed = results.iter().filter(|r| r.element.is_none()).count() as u64;
 
     let t = Instant::now();
     let empty = Model::default();
@@ -425,8 +466,15 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     report.metadata = Some(Metadata {
         timestamp: cfg.timestamp.clone(),
         sensor_serial: cfg.sensor_serial.clone(),
-        ifc_file: cfg.ifc_path.as_ref().map(|p| file_name(p)).unwrap_or_default(),
-        ifc_blake3: design.as_ref().map(|d| d.full.file_blake3.clone()).unwrap_or_default(),
+        ifc_file: cfg
+            .ifc_path
+            .as_ref()
+            .map(|p| file_name(p))
+            .unwrap_or_default(),
+        ifc_blake3: design
+            .as_ref()
+            .map(|d| d.full.file_blake3.clone())
+            .unwrap_or_default(),
         scan_file: file_name(&cfg.scan_path),
         scan_blake3,
         software_version: cfg.software_version.clone(),
@@ -464,10 +512,13 @@ fn register_scan(
     let mut transform = Transform::identity();
     let mut rep: Option<RegistrationReport> = None;
     if let Some(path) = &rc.control_points {
-        let text = std::fs::read_to_string(path).map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
-        let pairs: Vec<ControlPair> = register::parse_control_points(&text, &path.display().to_string())
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?;
+        let pairs: Vec<ControlPair> =
+            register::parse_control_points(&text, &path.display().to_string())
+                .map_err(|e| InspectError::Input(e.to_string()))?;
+        let fit = register::fit_control_points(&pairs, rc.with_scale)
             .map_err(|e| InspectError::Input(e.to_string()))?;
-        let fit = register::fit_control_points(&pairs, rc.with_scale).map_err(|e| InspectError::Input(e.to_string()))?;
         let r = RegistrationReport {
             method: if rc.with_scale { "umeyama" } else { "kabsch" }.to_string(),
             control_points: pairs
@@ -486,7 +537,10 @@ fn register_scan(
             transform: None,
         };
         if let Err(e) = register::check_residual(&fit, &pairs, rc.max_residual_m) {
-            return Err(InspectError::RegistrationRefused(format!("{}: {e}", path.display())));
+            return Err(InspectError::RegistrationRefused(format!(
+                "{}: {e}",
+                path.display()
+            )));
         }
         transform = fit.transform;
         rep = Some(r);
@@ -540,18 +594,35 @@ fn register_scan(
     Ok((rep, transform))
 }
 
-/// An element nobody scanned although a station would have seen most of it is `missing`.
-fn mark_missing(report: &mut Report, index: &DesignIndex, design: &Design, stations: &[V3], max_range_m: f64) {
+/// With the stations known, every element gets the share of its surface they would have seen
+/// (`expected_visible_pct`); one that would have been seen (≥ 20 %) but whose scanned
+/// coverage is under a quarter of that is `missing`: the scan shows what stands behind it, not
+/// it.
+fn mark_missing(
+    report: &mut Report,
+    index: &DesignIndex,
+    design: &Design,
+    stations: &[V3],
+    max_range_m: f64,
+) {
     if stations.is_empty() {
         return;
     }
-    for (ei, e) in report.elements.iter_mut().enumerate() {
-        if e.verdict != "not_scanned" {
-            continue;
-        }
-        let vis = expected_visibility(index, &design.full, design.to_full[ei], stations, max_range_m);
-        e.expected_visible_pct = Some(vis * 100.0);
-        if vis >= 0.5 {
+    let vis: Vec<f64> = (0..report.elements.len())
+        .into_par_iter()
+        .map(|ei| {
+            expected_visibility(
+                index,
+                &design.full,
+                design.to_full[ei],
+                stations,
+                max_range_m,
+            )
+        })
+        .collect();
+    for (e, v) in report.elements.iter_mut().zip(vis) {
+        e.expected_visible_pct = Some(v * 100.0);
+        if v >= 0.2 && e.coverage_pct < 0.25 * v * 100.0 {
             e.verdict = "missing";
         }
     }
@@ -611,7 +682,10 @@ fn deviations(
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+    p.file_name().map_or_else(
+        || p.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 /// Writes `bytes` to `dir/name` through a temporary file and a rename.
@@ -644,14 +718,19 @@ fn write_outputs(
     report: &Report,
 ) -> Result<Vec<PathBuf>, InspectError> {
     let out = &cfg.output;
-    std::fs::create_dir_all(&out.dir).map_err(|e| InspectError::Output(format!("{}: {e}", out.dir.display())))?;
+    std::fs::create_dir_all(&out.dir)
+        .map_err(|e| InspectError::Output(format!("{}: {e}", out.dir.display())))?;
     let mut written = Vec::new();
     if out.points_json_max > 0 {
         let stride = results.len().div_ceil(out.points_json_max).max(1);
         let pts = PointsFile {
             total: results.len() as u64,
             stride: stride as u64,
-            elements: model.elements.iter().map(|e| e.global_id.as_str()).collect(),
+            elements: model
+                .elements
+                .iter()
+                .map(|e| e.global_id.as_str())
+                .collect(),
             points: results
                 .iter()
                 .step_by(stride)
@@ -679,7 +758,11 @@ fn write_outputs(
         let png = render::plan_png(model, results, report, &render_opts);
         written.push(write_atomic(&out.dir, "plan.png", &png)?);
     }
-    written.push(write_atomic(&out.dir, "report.json", report::to_json(report).as_bytes())?);
+    written.push(write_atomic(
+        &out.dir,
+        "report.json",
+        report::to_json(report).as_bytes(),
+    )?);
     Ok(written)
 }
 

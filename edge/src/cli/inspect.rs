@@ -15,7 +15,9 @@ use eds_edge::ledger::{Entry, Ledger, SOFTWARE_VERSION};
 use eds_inspect::baseline::BaselineOptions;
 use eds_inspect::distance::DesignIndex;
 use eds_inspect::model::Filter;
-use eds_inspect::pipeline::{self, InspectConfig, InspectError, OutputConfig, Reference, RegistrationConfig};
+use eds_inspect::pipeline::{
+    self, InspectConfig, InspectError, OutputConfig, Reference, RegistrationConfig,
+};
 use eds_inspect::register::IcpOptions;
 use eds_inspect::render::RenderOptions;
 use eds_inspect::report::{ReportOptions, Tolerances};
@@ -253,7 +255,13 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
     let f: ConfigFile = toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     let base = path.parent().unwrap_or(Path::new("."));
-    let rel = |p: &Path| if p.is_absolute() { p.to_path_buf() } else { base.join(p) };
+    let rel = |p: &Path| {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            base.join(p)
+        }
+    };
     let mut notes = Vec::new();
 
     let scan_path = f
@@ -265,14 +273,25 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
     let reference = match f.reference.mode.as_deref().unwrap_or("ifc") {
         "ifc" => {
             if ifc_path.is_none() {
-                bail!("{}: ifc_path is missing (needed by reference mode \"ifc\")", path.display());
+                bail!(
+                    "{}: ifc_path is missing (needed by reference mode \"ifc\")",
+                    path.display()
+                );
             }
             Reference::Ifc
         }
         "baseline" => {
-            let b = f.reference.baseline_path.as_deref().map(rel).ok_or_else(|| {
-                anyhow!("{}: [reference] baseline_path is missing (mode = \"baseline\")", path.display())
-            })?;
+            let b = f
+                .reference
+                .baseline_path
+                .as_deref()
+                .map(rel)
+                .ok_or_else(|| {
+                    anyhow!(
+                        "{}: [reference] baseline_path is missing (mode = \"baseline\")",
+                        path.display()
+                    )
+                })?;
             let k = f.reference.plane_fit_k.unwrap_or(12);
             if k == 1 || k == 2 {
                 bail!("{}: [reference] plane_fit_k = {k}: a plane needs 3 or more neighbours (0 = unsigned)", path.display());
@@ -285,7 +304,10 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
                 },
             }
         }
-        other => bail!("{}: [reference] mode = {other:?}: expected \"ifc\" or \"baseline\"", path.display()),
+        other => bail!(
+            "{}: [reference] mode = {other:?}: expected \"ifc\" or \"baseline\"",
+            path.display()
+        ),
     };
 
     let mut tolerances = Tolerances::default();
@@ -314,7 +336,10 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
     }
     if let Some(p) = f.coverage.min_pct {
         if !(0.0..=100.0).contains(&p) {
-            bail!("{}: [coverage] min_pct = {p}: expected 0..100", path.display());
+            bail!(
+                "{}: [coverage] min_pct = {p}: expected 0..100",
+                path.display()
+            );
         }
         report.min_coverage = p / 100.0;
     }
@@ -329,14 +354,22 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
     registration.control_points = f.registration.control_points.as_deref().map(rel);
     registration.with_scale = f.registration.with_scale.unwrap_or(false);
     registration.icp = f.registration.icp.unwrap_or(false);
-    if let Some(r) = positive(f.registration.max_residual_mm, "[registration] max_residual_mm", path)? {
+    if let Some(r) = positive(
+        f.registration.max_residual_mm,
+        "[registration] max_residual_mm",
+        path,
+    )? {
         registration.max_residual_m = r / 1000.0;
     }
     let mut icp = IcpOptions::default();
     if let Some(n) = f.registration.icp_max_iterations {
         icp.max_iterations = n.max(1);
     }
-    if let Some(c) = positive(f.registration.icp_max_correspondence_mm, "[registration] icp_max_correspondence_mm", path)? {
+    if let Some(c) = positive(
+        f.registration.icp_max_correspondence_mm,
+        "[registration] icp_max_correspondence_mm",
+        path,
+    )? {
         icp.max_correspondence_m = c / 1000.0;
     }
     if let Some(n) = f.registration.icp_max_points {
@@ -345,7 +378,13 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
     registration.icp_options = icp;
 
     let mut output = OutputConfig {
-        dir: out.unwrap_or_else(|| f.output.dir.as_deref().map(rel).unwrap_or_else(|| base.join("out"))),
+        dir: out.unwrap_or_else(|| {
+            f.output
+                .dir
+                .as_deref()
+                .map(rel)
+                .unwrap_or_else(|| base.join("out"))
+        }),
         ..OutputConfig::default()
     };
     output.heatmap = f.output.heatmap.unwrap_or(true);
@@ -365,10 +404,23 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
         )),
         other => bail!("{}: [inference] mode = {other:?}: expected \"none\", \"builtin\" or \"http\"", path.display()),
     }
-    let _ = (&f.camera.model, f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy, f.camera.width, f.camera.height);
-    let _ = (&f.inference.model_path, &f.inference.url, f.inference.confidence);
+    let _ = (
+        &f.camera.model,
+        f.camera.fx,
+        f.camera.fy,
+        f.camera.cx,
+        f.camera.cy,
+        f.camera.width,
+        f.camera.height,
+    );
+    let _ = (
+        &f.inference.model_path,
+        &f.inference.url,
+        f.inference.confidence,
+    );
 
-    let attribution_max_m = positive(f.attribution_max_mm, "attribution_max_mm", path)?.unwrap_or(100.0) / 1000.0;
+    let attribution_max_m =
+        positive(f.attribution_max_mm, "attribution_max_mm", path)?.unwrap_or(100.0) / 1000.0;
     let cfg = InspectConfig {
         ifc_path,
         scan_path,
@@ -408,7 +460,12 @@ fn now_rfc3339() -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 // ---------------------------------------------------------------- eds inspect scan
@@ -416,7 +473,11 @@ fn now_rfc3339() -> String {
 fn scan(a: ScanArgs) -> Result<ExitCode> {
     let signer = match (&a.ledger, &a.key, &a.device_id) {
         (None, None, None) => None,
-        (Some(db), Some(key), Some(id)) => Some((db.clone(), keys::read_secret_key(key)?, DeviceId::new(id).with_context(|| format!("--device-id {id:?}"))?)),
+        (Some(db), Some(key), Some(id)) => Some((
+            db.clone(),
+            keys::read_secret_key(key)?,
+            DeviceId::new(id).with_context(|| format!("--device-id {id:?}"))?,
+        )),
         _ => bail!("--ledger, --key and --device-id go together"),
     };
     let (cfg, notes) = read_config(&a.config, a.out)?;
@@ -427,7 +488,10 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         Ok(o) => o,
         Err(e @ InspectError::RegistrationRefused(_)) => {
             if a.json {
-                println!("{}", serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()}));
+                println!(
+                    "{}",
+                    serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()})
+                );
             } else {
                 eprintln!("eds inspect scan: {e}");
             }
@@ -435,7 +499,10 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         }
         Err(e) => {
             if a.json {
-                println!("{}", serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()}));
+                println!(
+                    "{}",
+                    serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()})
+                );
             } else {
                 eprintln!("eds inspect scan: {e}");
             }
@@ -443,7 +510,12 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         }
     };
     let r = &outcome.report;
-    let failed: Vec<&str> = r.elements.iter().filter(|e| e.verdict == "fail").map(|e| e.global_id.as_str()).collect();
+    let failed: Vec<&str> = r
+        .elements
+        .iter()
+        .filter(|e| e.verdict == "fail")
+        .map(|e| e.global_id.as_str())
+        .collect();
     let mut record = None;
     if let Some((db, key, device)) = signer {
         record = Some(sign_report(&db, &key, device, &cfg, &outcome)?);
@@ -477,7 +549,12 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             r.compliant_pct, r.threshold_mm, r.coverage_pct, r.max_deviation_mm, r.mean_deviation_mm, r.clusters.len()
         );
         let counts = |v: &str| r.elements.iter().filter(|e| e.verdict == v).count();
-        println!("verdicts: {} pass, {} fail, {} not scanned", counts("pass"), counts("fail"), counts("not_scanned"));
+        println!(
+            "verdicts: {} pass, {} fail, {} not scanned",
+            counts("pass"),
+            counts("fail"),
+            counts("not_scanned")
+        );
         for e in r.elements.iter().filter(|e| e.verdict == "fail") {
             println!(
                 "  FAIL {} {} {:?}: p95 {:.1} mm, max {:.1} mm, compliant {:.1} % (tolerance {} mm), coverage {:.0} %",
@@ -491,7 +568,11 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             println!("signed into the ledger as sequence {seq}");
         }
     }
-    Ok(if failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(EXIT_INVALID) })
+    Ok(if failed.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_INVALID)
+    })
 }
 
 /// Appends the report (summary inline, files as blobs) to the ledger; returns its sequence.
@@ -517,8 +598,15 @@ fn sign_report(
     });
     entry.payload = serde_json::to_vec(&summary)?;
     for p in &outcome.written {
-        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let ty = if name.ends_with(".png") { "image/png" } else { "application/json" };
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let ty = if name.ends_with(".png") {
+            "image/png"
+        } else {
+            "application/json"
+        };
         let content = std::fs::read(p).with_context(|| format!("{}", p.display()))?;
         entry.blobs.push((name, ty.to_owned(), content));
     }
@@ -527,7 +615,10 @@ fn sign_report(
             let mut b = [0u8; 32];
             hex::decode_to_slice(&meta.ifc_blake3, &mut b)?;
             entry.reference_model = Some(ReferenceModel {
-                name: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+                name: path
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
                 blake3: b,
             });
         }
@@ -598,7 +689,9 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
         storeys: a.storey.clone(),
         ..Filter::default()
     };
-    let design = pipeline::load_design(&a.ifc, &filter).map_err(|e| anyhow!("{e}"))?.full;
+    let design = pipeline::load_design(&a.ifc, &filter)
+        .map_err(|e| anyhow!("{e}"))?
+        .full;
     let defects = match &a.defects {
         Some(p) => read_defects(p)?,
         None => Vec::new(),
@@ -611,14 +704,23 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
             | Defect::Missing { element } => element,
         };
         if design.by_global_id(id).is_none() {
-            bail!("defect on element {id}: no element of {} has that GlobalId", a.ifc.display());
+            bail!(
+                "defect on element {id}: no element of {} has that GlobalId",
+                a.ifc.display()
+            );
         }
     }
     let built = sim::as_built(&design, &defects);
     let scene = DesignIndex::build(&built);
     let stations = if a.station.is_empty() {
         let design_scene = DesignIndex::build(&design);
-        sim::stations_on_grid(&design, &design_scene, a.station_spacing, 1.5, a.storey.first().map(String::as_str))
+        sim::stations_on_grid(
+            &design,
+            &design_scene,
+            a.station_spacing,
+            1.5,
+            a.storey.first().map(String::as_str),
+        )
     } else {
         a.station.clone()
     };
@@ -634,7 +736,8 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
     let s = sim::simulate(&design, &scene, &cfg, &defects);
     let file = std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let mut w = BufWriter::new(file);
-    eds_inspect::scan::write_ply_with_stations(&mut w, &s.points, &stations).with_context(|| format!("{}", a.out.display()))?;
+    eds_inspect::scan::write_ply_with_stations(&mut w, &s.points, &stations)
+        .with_context(|| format!("{}", a.out.display()))?;
     drop(w);
     if let Some(tp) = &a.truth {
         let truth = serde_json::json!({
@@ -648,7 +751,8 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
                 "magnitude_mm": d.magnitude_m * 1000.0, "area_m2": d.area_m2,
             })).collect::<Vec<_>>(),
         });
-        std::fs::write(tp, serde_json::to_vec_pretty(&truth)?).with_context(|| format!("{}", tp.display()))?;
+        std::fs::write(tp, serde_json::to_vec_pretty(&truth)?)
+            .with_context(|| format!("{}", tp.display()))?;
     }
     println!(
         "simulated {} points from {} stations over {} elements in {:.1} s; wrote {}",

@@ -223,7 +223,10 @@ fn element_report(e: &Element, verdict: &'static str, tol_mm: f64, max_mm: f64) 
         compliant_pct: 99.0,
         coverage_pct: 80.0,
         design_area_m2: e.area(),
+        covered_area_m2: e.area() * 0.8,
+        cluster_count: 0,
         verdict,
+        expected_visible_pct: None,
     }
 }
 
@@ -254,6 +257,8 @@ fn room_report(model: &Model) -> Report {
                 area_m2: std::f64::consts::PI * 0.25 * 0.25,
                 median_mm: -8.0,
                 peak_mm: -15.0,
+                bbox_min: [1.75, 0.2, 1.25],
+                bbox_max: [2.25, 0.2, 1.75],
             },
             Cluster {
                 element: Some(e[1].global_id.clone()),
@@ -263,8 +268,12 @@ fn room_report(model: &Model) -> Report {
                 area_m2: std::f64::consts::PI * 0.1 * 0.1,
                 median_mm: 25.0,
                 peak_mm: 26.0,
+                bbox_min: [5.8, 2.4, 0.9],
+                bbox_max: [5.8, 2.6, 1.1],
             },
         ],
+        registration: None,
+        metadata: None,
     }
 }
 
@@ -278,6 +287,8 @@ fn empty_report() -> Report {
         coverage_pct: 0.0,
         elements: Vec::new(),
         clusters: Vec::new(),
+        registration: None,
+        metadata: None,
     }
 }
 

@@ -134,8 +134,8 @@ impl Default for ReportOptions {
         ReportOptions {
             threshold_m: 0.010,
             tolerances: Tolerances::default(),
-            coverage_cell_m: 0.05,
-            coverage_radius_m: 0.05,
+            coverage_cell_m: 0.02,
+            coverage_radius_m: 0.01,
             cluster_link_m: 0.05,
             cluster_min_points: 20,
             min_coverage: 0.10,

@@ -253,7 +253,10 @@ impl PcdDecoder {
                 return Err(ScanError::malformed(
                     name,
                     Position::Line(*l),
-                    format!("expected VIEWPOINT with 7 numbers (tx ty tz qw qx qy qz), found {:?}", v.join(" ")),
+                    format!(
+                        "expected VIEWPOINT with 7 numbers (tx ty tz qw qx qy qz), found {:?}",
+                        v.join(" ")
+                    ),
                 ));
             }
             if nums[..3] != [0.0, 0.0, 0.0] {

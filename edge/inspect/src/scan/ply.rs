@@ -104,7 +104,11 @@ impl PlyDecoder {
                     let v: Vec<f64> = words[2..].iter().filter_map(|w| w.parse().ok()).collect();
                     match v.as_slice() {
                         [x, y, z] if v.iter().all(|c| c.is_finite()) => stations.push([*x, *y, *z]),
-                        _ => return Err(bad("expected \"comment station X Y Z\" with three finite numbers")),
+                        _ => {
+                            return Err(bad(
+                                "expected \"comment station X Y Z\" with three finite numbers",
+                            ))
+                        }
                     }
                 }
                 None | Some("comment") | Some("obj_info") => {}

@@ -28,7 +28,11 @@ pub fn write_ply(out: &mut dyn Write, points: &[[f64; 3]]) -> io::Result<()> {
 
 /// [`write_ply`] with the scanner positions as `comment station X Y Z` header lines (after
 /// `comment eds-inspect`), which the reader returns in [`crate::scan::ScanHeader::stations`].
-pub fn write_ply_with_stations(out: &mut dyn Write, points: &[[f64; 3]], stations: &[[f64; 3]]) -> io::Result<()> {
+pub fn write_ply_with_stations(
+    out: &mut dyn Write,
+    points: &[[f64; 3]],
+    stations: &[[f64; 3]],
+) -> io::Result<()> {
     let comments: String = stations
         .iter()
         .map(|s| format!("comment station {} {} {}\n", s[0], s[1], s[2]))
