@@ -271,8 +271,8 @@ fn bench_unit(quick: bool) {
     let dir = tmp.path();
     let ifc = shared_data().join("ifc/AC20-FZK-Haus.ifc");
     let scan = dir.join("unit.ply");
-    // 0.045° at 4 stations ≈ 10 M returns on the ground floor; --quick: 0.2°.
-    let step = if quick { "0.2" } else { "0.045" };
+    // 0.22° from the default station grid (9 stations) ≈ 10 M returns on the ground floor.
+    let step = if quick { "0.6" } else { "0.22" };
     let (sim_s, _, sim_out) = timed(Command::new(&eds).args([
         "inspect",
         "simulate",

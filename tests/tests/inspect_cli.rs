@@ -24,6 +24,12 @@ fn stderr(o: &Output) -> String {
 /// A small clean scan of IfcOpenHouse (fast), written once per test.
 fn small_scan(dir: &Path) -> std::path::PathBuf {
     let scan = dir.join("house.ply");
+    // One station in front of the house (it has no storey grid to place them on).
+    let bb = eds_inspect::ifc::load(&shared_data().join("ifc/IfcOpenHouse_IFC4.ifc"))
+        .unwrap()
+        .bbox();
+    let c = bb.center();
+    let station = format!("--station={},{},{}", bb.max[0] + 6.0, c[1], c[2]);
     let out = eds(&[
         "inspect",
         "simulate",
@@ -32,6 +38,7 @@ fn small_scan(dir: &Path) -> std::path::PathBuf {
             .join("ifc/IfcOpenHouse_IFC4.ifc")
             .display()
             .to_string(),
+        &station,
         "--step-deg",
         "0.5",
         "--out",

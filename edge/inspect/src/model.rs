@@ -57,7 +57,7 @@ impl Filter {
                     || k.strip_prefix(&c)
                         .is_some_and(|rest| rest == "standardcase" || rest == "elementedcase")
             });
-        let id_ok = self.global_ids.is_empty() || self.global_ids.iter().any(|g| *g == e.global_id);
+        let id_ok = self.global_ids.is_empty() || self.global_ids.contains(&e.global_id);
         storey_ok && class_ok && id_ok
     }
 }
