@@ -118,7 +118,7 @@ fn exact_stats_on_known_values() {
         .collect();
     let opts = ReportOptions {
         min_coverage: 0.0,
-        ..ReportOptions::default()
+        ..synthetic_opts()
     };
     let r = build(&m, &results, &opts);
     assert_eq!(r.point_count, 20);
@@ -255,7 +255,7 @@ fn column_tolerance_applies_in_the_report() {
         on_quad(&m, 0, 0.5, 1.0, 0.007),
         on_quad(&m, 1, 2.5, 1.0, 0.007),
     ];
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert!(close(r.elements[0].tolerance_mm, 5.0));
     assert!(close(r.elements[0].compliant_pct, 0.0));
     assert!(close(r.elements[1].tolerance_mm, 10.0));
@@ -276,7 +276,7 @@ fn left_half_coverage(cell: f64, radius: f64) -> f64 {
     let opts = ReportOptions {
         coverage_cell_m: cell,
         coverage_radius_m: radius,
-        ..ReportOptions::default()
+        ..synthetic_opts()
     };
     let r = build(&m, &results, &opts);
     assert!(close(r.coverage_pct, r.elements[0].coverage_pct));
@@ -316,7 +316,7 @@ fn full_scan_covers_everything_and_faces_do_not_leak() {
     let m = model(vec![element("P1", "IfcPlate", mesh)]);
     let mut rng = Rng(3);
     let results = scan_quad(&m, 0, &mut rng, 10_000.0, |_, _, _| true, |_, _, _| 0.0);
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     let c = r.elements[0].coverage_pct;
     assert!((c - 50.0).abs() < 0.01, "{c}");
 }
@@ -356,7 +356,7 @@ fn depression_scan(
 }
 
 fn check_depression(m: &Model, results: &[PointResult], centre: [f64; 2]) {
-    let r = build(m, results, &ReportOptions::default());
+    let r = build(m, results, &synthetic_opts());
     assert_eq!(r.clusters.len(), 1, "{:?}", r.clusters);
     let c = &r.clusters[0];
     assert_eq!(c.element.as_deref(), Some("W1"));
@@ -428,7 +428,7 @@ fn clean_noise_makes_no_cluster_and_everything_passes() {
             |_, _, r| 0.002 * r.gauss(),
         ));
     }
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert!(r.clusters.is_empty(), "{:?}", r.clusters);
     for e in &r.elements {
         assert_eq!(e.verdict, "pass", "{e:?}");
@@ -468,7 +468,7 @@ fn scattered_exceedances_linked_into_chains_are_not_clusters() {
         .max()
         .unwrap_or(0);
     assert!(biggest >= 50, "chains reach only {biggest} points");
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert!(r.clusters.is_empty(), "{:?}", r.clusters);
     assert_eq!(r.elements[0].verdict, "fail", "93.6 % compliant < 95 %");
 }
@@ -488,7 +488,7 @@ fn element_without_points_is_not_scanned() {
         |_, _, _| true,
         |_, _, r| 0.002 * r.gauss(),
     );
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert_eq!(r.elements[0].verdict, "pass");
     assert_eq!(r.elements[1].verdict, "not_scanned");
     assert_eq!(r.elements[1].point_count, 0);
@@ -502,7 +502,7 @@ fn low_coverage_is_not_scanned() {
     let mut rng = Rng(10);
     // A 0.3 m wide strip: 7.5 % (+ bias) < 10 %.
     let results = scan_quad(&m, 0, &mut rng, 10_000.0, |x, _, _| x < 0.25, |_, _, _| 0.0);
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert!(r.elements[0].coverage_pct < 10.0);
     assert_eq!(r.elements[0].verdict, "not_scanned");
 }
@@ -519,7 +519,7 @@ fn baseline_mode_counts_every_point() {
             signed_m: 0.004 * k as f64,
         })
         .collect();
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert_eq!(r.point_count, 4);
     assert!(close(r.compliant_pct, 75.0));
     assert!(close(r.max_deviation_mm, 12.0));
@@ -537,7 +537,7 @@ fn unattributed_points_do_not_count_in_ifc_mode() {
         surface: [9.0, 9.0, 9.0],
         signed_m: 0.5,
     });
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     assert_eq!(r.point_count, 1);
     assert!(close(r.max_deviation_mm, 1.0));
 }
@@ -548,7 +548,7 @@ fn json_has_the_seed_fields_first() {
     let results = vec![on_quad(&m, 0, 1.0, 1.0, 0.001)];
     let opts = ReportOptions {
         min_coverage: 0.0,
-        ..ReportOptions::default()
+        ..synthetic_opts()
     };
     let mut r = build(&m, &results, &opts);
     r.metadata = Some(Metadata {
@@ -608,7 +608,7 @@ fn json_has_the_seed_fields_first() {
 fn bad_input_is_named() {
     let m = model(vec![element("W1", "IfcWall", quad(0.0, 0.0, 2.0, 2.0))]);
     let ok = on_quad(&m, 0, 1.0, 1.0, 0.001);
-    let o = ReportOptions::default();
+    let o = synthetic_opts();
     let e = try_build(
         &m,
         &[
@@ -712,7 +712,7 @@ fn build_panics_with_the_error() {
         signed_m: f64::NAN,
         ..on_quad(&m, 0, 1.0, 1.0, 0.0)
     };
-    build(&m, &[p], &ReportOptions::default());
+    build(&m, &[p], &synthetic_opts());
 }
 
 /// `cargo test -p eds-inspect --release --lib report::tests::build_time_10m -- --ignored --nocapture`
@@ -751,7 +751,7 @@ fn build_time_10m() {
     }
     results.truncate(10_000_000);
     let t = std::time::Instant::now();
-    let r = build(&m, &results, &ReportOptions::default());
+    let r = build(&m, &results, &synthetic_opts());
     let dt = t.elapsed();
     println!(
         "build(): {} results, {} elements, {} clusters, coverage {:.2} %, {:.3} s on {} threads",
@@ -773,7 +773,7 @@ fn build_time_10m() {
     let t = std::time::Instant::now();
     let no_radius = ReportOptions {
         coverage_radius_m: 0.0,
-        ..ReportOptions::default()
+        ..synthetic_opts()
     };
     let r0 = build(&m, &results, &no_radius);
     println!(
@@ -790,7 +790,7 @@ fn build_time_10m() {
         })
         .collect();
     let t = std::time::Instant::now();
-    let rs = build(&m, &shifted, &ReportOptions::default());
+    let rs = build(&m, &shifted, &synthetic_opts());
     println!(
         "  build() with every point over tolerance: {:.3} s, {} clusters",
         t.elapsed().as_secs_f64(),
@@ -818,7 +818,7 @@ fn grouped_marking_equals_marking_each_point() {
             |_, _, r| 0.002 * r.gauss(),
         ));
     }
-    let (r, grouped) = try_build_with_coverage(&m, &results, &ReportOptions::default()).unwrap();
+    let (r, grouped) = try_build_with_coverage(&m, &results, &synthetic_opts()).unwrap();
     let each = CoverageGrid::build(&m, 0.05, 0.05).unwrap();
     for p in &results {
         each.mark(p.element.unwrap(), p.triangle, p.surface);
@@ -870,5 +870,15 @@ proptest! {
         got.sort();
         want.sort();
         prop_assert_eq!(got, want);
+    }
+}
+
+/// The options these synthetic scans (about 1 point per cm²) were written for: 5 cm cells and
+/// radius. The shipped defaults (2 cm / 1 cm) follow a terrestrial scanner's density.
+fn synthetic_opts() -> ReportOptions {
+    ReportOptions {
+        coverage_cell_m: 0.05,
+        coverage_radius_m: 0.05,
+        ..ReportOptions::default()
     }
 }
