@@ -510,10 +510,11 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         }
     };
     let r = &outcome.report;
+    // An element that fails or is missing fails the inspection (exit 1).
     let failed: Vec<&str> = r
         .elements
         .iter()
-        .filter(|e| e.verdict == "fail")
+        .filter(|e| matches!(e.verdict, "fail" | "missing"))
         .map(|e| e.global_id.as_str())
         .collect();
     let mut record = None;
@@ -550,11 +551,22 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         );
         let counts = |v: &str| r.elements.iter().filter(|e| e.verdict == v).count();
         println!(
-            "verdicts: {} pass, {} fail, {} not scanned",
+            "verdicts: {} pass, {} fail, {} missing, {} not scanned",
             counts("pass"),
             counts("fail"),
+            counts("missing"),
             counts("not_scanned")
         );
+        for e in r.elements.iter().filter(|e| e.verdict == "missing") {
+            println!(
+                "  MISSING {} {} {:?}: coverage {:.0} % where the stations would have seen {:.0} %",
+                e.class,
+                e.global_id,
+                e.name,
+                e.coverage_pct,
+                e.expected_visible_pct.unwrap_or(0.0)
+            );
+        }
         for e in r.elements.iter().filter(|e| e.verdict == "fail") {
             println!(
                 "  FAIL {} {} {:?}: p95 {:.1} mm, max {:.1} mm, compliant {:.1} % (tolerance {} mm), coverage {:.0} %",
@@ -594,7 +606,7 @@ fn sign_report(
         "point_count": r.point_count,
         "threshold_mm": r.threshold_mm,
         "coverage_pct": r.coverage_pct,
-        "failed": r.elements.iter().filter(|e| e.verdict == "fail").map(|e| e.global_id.clone()).collect::<Vec<_>>(),
+        "failed": r.elements.iter().filter(|e| matches!(e.verdict, "fail" | "missing")).map(|e| e.global_id.clone()).collect::<Vec<_>>(),
     });
     entry.payload = serde_json::to_vec(&summary)?;
     for p in &outcome.written {

@@ -12,6 +12,8 @@ use std::collections::BTreeMap;
 pub(crate) const PASS: Rgb = [150, 215, 150];
 /// Verdict `fail`.
 pub(crate) const FAIL: Rgb = [225, 55, 45];
+/// Verdict `missing` (not built where the design has it).
+pub(crate) const MISSING: Rgb = [150, 60, 200];
 /// Verdict `not_scanned` (with [`HATCH`] lines).
 pub(crate) const NOT_SCANNED: Rgb = [210, 210, 210];
 /// The hatch over `not_scanned`.
@@ -98,10 +100,13 @@ pub(crate) fn draw(model: &Model, report: &Report, opts: &RenderOptions) -> Canv
             let mut fill = match v {
                 Some("pass") => PASS,
                 Some("fail") => FAIL,
+                Some("missing") => MISSING,
                 Some(_) => NOT_SCANNED,
                 None => UNLISTED,
             };
-            if matches!(v, Some(s) if s != "pass" && s != "fail") && (x + y).rem_euclid(6) == 0 {
+            if matches!(v, Some(s) if s != "pass" && s != "fail" && s != "missing")
+                && (x + y).rem_euclid(6) == 0
+            {
                 fill = HATCH;
             }
             let floor = is_floor_like(&e.class);
@@ -144,9 +149,10 @@ pub(crate) fn draw(model: &Model, report: &Report, opts: &RenderOptions) -> Canv
         INK,
     );
     let l2 = format!(
-        "pass {}  fail {}  not scanned {}  |  compliant {:.1} %  |  coverage {:.1} %  |  {} clusters",
+        "pass {}  fail {}  missing {}  not scanned {}  |  compliant {:.1} %  |  coverage {:.1} %  |  {} clusters",
         count("pass"),
         count("fail"),
+        count("missing"),
         count("not_scanned"),
         report.compliant_pct,
         report.coverage_pct,
@@ -165,6 +171,7 @@ pub(crate) fn draw(model: &Model, report: &Report, opts: &RenderOptions) -> Canv
     let mut x = m.margin;
     x = swatch(&mut c, x, ly, PASS, "pass", &m);
     x = swatch(&mut c, x, ly, FAIL, "fail", &m);
+    x = swatch(&mut c, x, ly, MISSING, "missing", &m);
     let s = (7 * m.scale) as i64;
     c.fill_rect(x, ly, 2 * s, s, NOT_SCANNED);
     for yy in ly..ly + s {
