@@ -595,7 +595,7 @@ fn register_scan(
 }
 
 /// With the stations known, every element gets the share of its surface they would have seen
-/// (`expected_visible_pct`); one that would have been seen (≥ 20 %) but whose scanned
+/// (`expected_visible_pct`); one that would have been seen (≥ 30 %) but whose scanned
 /// coverage is under a quarter of that is `missing`: the scan shows what stands behind it, not
 /// it.
 fn mark_missing(
@@ -622,7 +622,7 @@ fn mark_missing(
         .collect();
     for (e, v) in report.elements.iter_mut().zip(vis) {
         e.expected_visible_pct = Some(v * 100.0);
-        if v >= 0.2 && e.coverage_pct < 0.25 * v * 100.0 {
+        if v >= 0.3 && e.coverage_pct < 0.25 * v * 100.0 {
             e.verdict = "missing";
         }
     }
