@@ -14,7 +14,7 @@
 //! `-- --only distance,baseline,unit` for a part). Needs `pip install scipy open3d-cpu` (and
 //! Debian `libusb-1.0-0` for Open3D); a missing peer is reported, not skipped silently.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
@@ -334,7 +334,6 @@ fn main() {
     if want("unit") {
         bench_unit(quick);
     }
-    let _ = PathBuf::new();
 }
 
 fn rayon_threads() -> usize {

@@ -8,7 +8,7 @@
 
 use crate::baseline::{BaselineIndex, BaselineOptions};
 use crate::distance::DesignIndex;
-use crate::geom::V3;
+use crate::geom::{add, dot, norm, scale, sub, RayCast, V3};
 use crate::model::{Filter, Model};
 use crate::register::{self, ControlPair, IcpOptions, Transform};
 use crate::render::{self, RenderOptions};
@@ -262,23 +262,16 @@ pub fn expected_visibility(
                 u = 1.0 - u;
                 v = 1.0 - v;
             }
-            let q = crate::geom::add(
-                p0,
-                crate::geom::add(
-                    crate::geom::scale(crate::geom::sub(p1, p0), u),
-                    crate::geom::scale(crate::geom::sub(p2, p0), v),
-                ),
-            );
+            let q = add(p0, add(scale(sub(p1, p0), u), scale(sub(p2, p0), v)));
             let w = a / n as f64;
             total += w;
             let visible = stations.iter().any(|s| {
-                let d = crate::geom::sub(q, *s);
-                let dist = crate::geom::norm(d);
-                if dist <= 1e-6 || dist > max_range_m || crate::geom::dot(normal, d) >= 0.0 {
+                let d = sub(q, *s);
+                let dist = norm(d);
+                if dist <= 1e-6 || dist > max_range_m || dot(normal, d) >= 0.0 {
                     return false;
                 }
-                let dir = crate::geom::scale(d, 1.0 / dist);
-                use crate::geom::RayCast;
+                let dir = scale(d, 1.0 / dist);
                 index
                     .cast(*s, dir, dist + 0.01)
                     .is_some_and(|h| h.element as usize == ei && (h.t - dist).abs() < 0.01)

@@ -206,7 +206,9 @@ struct ScanSection {
     max_range_m: Option<f64>,
 }
 
-/// The seed's camera block: the serial is used; the intrinsics are kept for depth-map inference.
+/// The seed's camera block: the serial is used; the intrinsics are accepted (for the seed's
+/// depth-map inference, not part of this build) and not read.
+#[allow(dead_code)]
 #[derive(Debug, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 struct CameraSection {
@@ -220,7 +222,8 @@ struct CameraSection {
     height: Option<u32>,
 }
 
-/// The seed's inference block (`none`, `builtin` ONNX, `http`).
+/// The seed's inference block (`none`, `builtin` ONNX, `http`): only `mode` is read.
+#[allow(dead_code)]
 #[derive(Debug, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 struct InferenceSection {
@@ -404,20 +407,6 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<(InspectConfig, Vec<
         )),
         other => bail!("{}: [inference] mode = {other:?}: expected \"none\", \"builtin\" or \"http\"", path.display()),
     }
-    let _ = (
-        &f.camera.model,
-        f.camera.fx,
-        f.camera.fy,
-        f.camera.cx,
-        f.camera.cy,
-        f.camera.width,
-        f.camera.height,
-    );
-    let _ = (
-        &f.inference.model_path,
-        &f.inference.url,
-        f.inference.confidence,
-    );
 
     let attribution_max_m =
         positive(f.attribution_max_mm, "attribution_max_mm", path)?.unwrap_or(100.0) / 1000.0;
@@ -486,17 +475,6 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
     }
     let outcome = match pipeline::run(&cfg) {
         Ok(o) => o,
-        Err(e @ InspectError::RegistrationRefused(_)) => {
-            if a.json {
-                println!(
-                    "{}",
-                    serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()})
-                );
-            } else {
-                eprintln!("eds inspect scan: {e}");
-            }
-            return Ok(ExitCode::from(EXIT_INVALID));
-        }
         Err(e) => {
             if a.json {
                 println!(
@@ -506,7 +484,12 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             } else {
                 eprintln!("eds inspect scan: {e}");
             }
-            return Ok(ExitCode::from(EXIT_ERROR));
+            // A refused registration is a verdict on the scan (1); anything else could not run (2).
+            let code = match e {
+                InspectError::RegistrationRefused(_) => EXIT_INVALID,
+                _ => EXIT_ERROR,
+            };
+            return Ok(ExitCode::from(code));
         }
     };
     let r = &outcome.report;
