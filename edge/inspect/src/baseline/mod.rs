@@ -18,7 +18,8 @@
 //! use 0.17 M q/s on the first pass (it fits ~1 M planes) and 0.52 M q/s after; fitting all
 //! planes up front takes 5.7 s, then 0.56–0.60 M q/s, so fitting on use is the default.
 //! scipy `cKDTree.query(workers=-1)` on the same distribution ran at 0.11–0.14 M q/s in the
-//! same session (`baseline::tests::throughput`, `baseline::tests::tuning`).
+//! same session (one-off tuning runs while building it; the shipped comparison with scipy is
+//! `cargo bench -p eds-tests --bench inspect`, numbers in docs/benchmarks.md).
 
 #[cfg(test)]
 mod tests;

@@ -26,8 +26,8 @@
 //!
 //! Cost: one parallel pass over the results (home cell, counts, candidates), coverage marked
 //! once per home cell, one grouped copy of the signed values for exact per-element p95s, and
-//! clustering of the candidates only. `cargo test -p eds-inspect --release --lib
-//! report::tests::build_time_10m -- --ignored --nocapture` times 10 M results.
+//! clustering of the candidates only. The `report_s` stage of `eds inspect scan --json`
+//! times it (10 M points: docs/benchmarks.md, UC-1 unit).
 
 pub mod cluster;
 pub mod coverage;
