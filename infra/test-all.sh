@@ -32,7 +32,7 @@ step "tests"
 cargo test --workspace --locked
 
 step "second, independent verifier (Python, written from docs/formats.md) on the golden vectors"
-python3 -c 'import blake3, cryptography' 2>/dev/null || python3 -m pip install --quiet blake3 cryptography
+python3 -c 'import blake3' 2>/dev/null || python3 -m pip install --quiet blake3
 python3 tools/pyverify/run_vectors.py
 
 step "fuzz targets build"

@@ -18,14 +18,18 @@
 //! 8. every blob present (`blob_missing`) with its length (`blob_length_mismatch`) and BLAKE3
 //!    (`blob_hash_mismatch`).
 //!
-//! Signatures are checked in batches (ed25519-dalek `verify_batch`); when a batch fails, each of
-//! its signatures is checked alone to find the first bad one, so the report is the same as with
-//! one-by-one verification.
+//! Signatures follow the one rule of [`crate::eddsa`] (cofactored, canonical encodings, no
+//! small-order `R` or key). They are checked in batches ([`eddsa::verify_batch`], which under
+//! that rule accepts a batch exactly when each signature holds alone); when a batch fails, each of
+//! its signatures is checked alone to find the first bad one, so the verdict and the report are
+//! those of one-by-one verification, however the records are split into batches and however many
+//! follow.
 
-use ed25519_dalek::{Signature, VerifyingKey};
+use ed25519_dalek::VerifyingKey;
 use eds_proto::record::{Hash, KeyRotation, Record, RecordBody, RecordKind, GENESIS_PREV_HASH};
 use eds_proto::{DecodeError, DeviceId, KeyId};
 
+use crate::eddsa::{self, CheckedKey, Rejection};
 use crate::keys::{key_id, KeyStatus, TrustedKeys};
 use crate::sign::record_hash;
 
@@ -107,9 +111,9 @@ pub enum Failure {
         /// Revoked in the trust set, or retired at which sequence.
         why: String,
     },
-    /// The signature does not verify.
-    #[error("bad signature")]
-    BadSignature,
+    /// The signature does not verify (formats.md §2 "Signature validity"); the rule it broke.
+    #[error("bad signature: {0}")]
+    BadSignature(Rejection),
     /// `prev_hash` is not the previous record's hash.
     #[error("prev_hash mismatch: expected {}, found {}", hex::encode(.expected), hex::encode(.found))]
     PrevHashMismatch {
@@ -172,7 +176,7 @@ impl Failure {
             Failure::Equivocation { .. } => "equivocation",
             Failure::UnknownKey(_) => "unknown_key",
             Failure::RevokedKey { .. } => "revoked_key",
-            Failure::BadSignature => "bad_signature",
+            Failure::BadSignature(_) => "bad_signature",
             Failure::PrevHashMismatch { .. } => "prev_hash_mismatch",
             Failure::TimestampRegression { .. } => "timestamp_regression",
             Failure::BlobMissing { .. } => "blob_missing",
@@ -184,12 +188,14 @@ impl Failure {
     }
 }
 
-/// Batch-verifies the signatures of `jobs` (ed25519-dalek `verify_batch`).
+/// Batch-verifies the signatures of `jobs` ([`eddsa::verify_batch`]); false as soon as one
+/// fails its per-signature checks.
 fn batch_ok(jobs: &[Pending]) -> bool {
-    let msgs: Vec<&[u8]> = jobs.iter().map(|p| p.message.as_slice()).collect();
-    let sigs: Vec<Signature> = jobs.iter().map(|p| p.signature).collect();
-    let keys: Vec<VerifyingKey> = jobs.iter().map(|p| p.key).collect();
-    ed25519_dalek::verify_batch(&msgs, &sigs, &keys).is_ok()
+    let prepared: Result<Vec<_>, _> = jobs
+        .iter()
+        .map(|p| eddsa::prepare(&p.key, &p.message, &p.signature))
+        .collect();
+    prepared.is_ok_and(|v| eddsa::verify_batch(&v))
 }
 
 /// The first failure of a chain: where and why.
@@ -287,9 +293,9 @@ impl Rejected {
 struct Pending {
     index: usize,
     sequence: u64,
-    key: VerifyingKey,
+    key: CheckedKey,
     message: Vec<u8>,
-    signature: Signature,
+    signature: [u8; 64],
 }
 
 /// Verifies a chain record by record; see the module docs for the order of checks.
@@ -305,6 +311,8 @@ pub struct ChainVerifier {
     used_keys: Vec<VerifyingKey>,
     /// Keys introduced by rotation records, in order.
     rotated_keys: Vec<VerifyingKey>,
+    /// Keys that passed the key rules of [`crate::eddsa`] (vetted once each).
+    checked_keys: Vec<CheckedKey>,
     active: Option<KeyId>,
     device: Option<DeviceId>,
     hashes: Vec<Hash>,
@@ -334,6 +342,7 @@ impl ChainVerifier {
             retired: Vec::new(),
             used_keys: Vec::new(),
             rotated_keys: Vec::new(),
+            checked_keys: Vec::new(),
             active: None,
             device: None,
             hashes: Vec::new(),
@@ -502,8 +511,8 @@ impl ChainVerifier {
             return Ok(());
         }
         for p in &pending {
-            if p.key.verify_strict(&p.message, &p.signature).is_err() {
-                return Err(self.fail(p.index, Some(p.sequence), Failure::BadSignature));
+            if let Err(why) = eddsa::verify(&p.key, &p.message, &p.signature) {
+                return Err(self.fail(p.index, Some(p.sequence), Failure::BadSignature(why)));
             }
         }
         Ok(())
@@ -562,6 +571,9 @@ impl ChainVerifier {
         }
 
         let key = self.key_for(&body).map_err(pre)?;
+        let checked = self
+            .checked(&key)
+            .map_err(|why| pre(Failure::BadSignature(why)))?;
         let rotated_in = if body.kind == RecordKind::KeyRotation {
             let rot = KeyRotation::decode(&body.payload).expect("checked by the decoder");
             let bad = |reason: String| {
@@ -589,9 +601,9 @@ impl ChainVerifier {
         let job = Pending {
             index,
             sequence: seq,
-            key,
+            key: checked,
             message: RecordBody::signing_message(&encoded[..body_len]),
-            signature: Signature::from_bytes(&signature),
+            signature,
         };
         let post = |f: Failure, job: Pending| Err(Rejected::new(Some(seq), f, Some(job)));
         if let Some(f) = equivocation {
@@ -660,6 +672,20 @@ impl ChainVerifier {
         self.last_ts = body.timestamp_ms;
         self.pending.push(job);
         Ok(())
+    }
+
+    /// `key`, vetted by the key rules (once per key and verifier).
+    fn checked(&mut self, key: &VerifyingKey) -> Result<CheckedKey, Rejection> {
+        if let Some(k) = self
+            .checked_keys
+            .iter()
+            .find(|k| k.as_bytes() == key.as_bytes())
+        {
+            return Ok(*k);
+        }
+        let k = CheckedKey::new(key)?;
+        self.checked_keys.push(k);
+        Ok(k)
     }
 
     /// The trusted, unrevoked, unretired key of `body.key_id`.

@@ -3,7 +3,7 @@
 //!
 //! The byte formats are in `eds_proto::frames`; this module adds what needs BLAKE3 or Ed25519.
 
-use ed25519_dalek::{Signature, Signer, SigningKey};
+use ed25519_dalek::{Signer, SigningKey};
 use eds_proto::frames::{
     Beacon, BeaconAlert, DeviceTag, FlagFrame, FrameLocation, DEVICE_TAG_CONTEXT, DEVICE_TAG_LEN,
     HEAD_HASH_PREFIX_LEN, MAX_CLASS_LEN, MAX_LAT_E7, MAX_LON_E7,
@@ -12,6 +12,7 @@ use eds_proto::record::{Hash, InvalidField, Record, RecordKind};
 use eds_proto::{DecodeError, DeviceId, KeyId, SIGNATURE_LEN};
 use serde_json::Value;
 
+use crate::eddsa::{self, CheckedKey};
 use crate::keys::{key_id, KeyStatus, TrustedKeys};
 
 /// `BLAKE3(DEVICE_TAG_CONTEXT || device_id)[..6]`: how a beacon names its device.
@@ -68,7 +69,7 @@ impl FrameError {
     }
 }
 
-/// Decodes a flag frame and verifies its signature (`verify_strict`) with the key of `keys`
+/// Decodes a flag frame and verifies its signature (the rule of [`crate::eddsa`]) with the key of `keys`
 /// its `key_id` names, which must be active. Checks run in that order: decoding, key known,
 /// key not revoked, signature.
 pub fn verify_flag_frame(bytes: &[u8], keys: &TrustedKeys) -> Result<FlagFrame, FrameError> {
@@ -80,11 +81,9 @@ pub fn verify_flag_frame(bytes: &[u8], keys: &TrustedKeys) -> Result<FlagFrame, 
         return Err(FrameError::RevokedKey(frame.key_id));
     }
     let body = &bytes[..bytes.len() - SIGNATURE_LEN];
-    key.verify_strict(
-        &FlagFrame::signing_message(body),
-        &Signature::from_bytes(&signature),
-    )
-    .map_err(|_| FrameError::BadSignature)?;
+    let key = CheckedKey::new(&key).map_err(|_| FrameError::BadSignature)?;
+    eddsa::verify(&key, &FlagFrame::signing_message(body), &signature)
+        .map_err(|_| FrameError::BadSignature)?;
     Ok(frame)
 }
 

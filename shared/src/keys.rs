@@ -141,18 +141,12 @@ pub fn parse_public_key(s: &str) -> Result<VerifyingKey, KeyError> {
     })
 }
 
-/// An Ed25519 public key that EdgeSentry accepts: a canonical point encoding (RFC 8032
-/// §5.1.3: y < p, and not x = 0 with the sign bit set, checked by re-encoding) that is not of
-/// small order.
+/// An Ed25519 public key that EdgeSentry accepts (docs/formats.md §2): a canonical point
+/// encoding (RFC 8032 §5.1.3: y < p, and not x = 0 with the sign bit set) that is neither of
+/// small order nor of mixed order (it lies in the prime-order subgroup).
 pub fn public_key_from_bytes(bytes: &[u8; 32]) -> Result<VerifyingKey, String> {
-    let key = VerifyingKey::from_bytes(bytes).map_err(|e| format!("not an Ed25519 point: {e}"))?;
-    if key.to_edwards().compress().as_bytes() != bytes {
-        return Err("not the canonical encoding of its point".into());
-    }
-    if key.is_weak() {
-        return Err("a point of small order (weak key)".into());
-    }
-    Ok(key)
+    crate::eddsa::CheckedKey::from_bytes(bytes).map_err(|e| e.to_string())?;
+    VerifyingKey::from_bytes(bytes).map_err(|e| format!("not an Ed25519 point: {e}"))
 }
 
 /// Status of a trusted key.

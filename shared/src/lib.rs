@@ -12,6 +12,7 @@
 
 pub mod bundle;
 pub mod chain;
+pub mod eddsa;
 pub mod frames;
 pub mod keys;
 pub mod merkle;

@@ -7,7 +7,8 @@
 //!
 //! Verification follows the signed-note rules: signatures whose (name, key ID) match no known
 //! verifier are ignored, a matching signature that fails to verify rejects the whole note, and
-//! at least one known signature must verify. Ed25519 verification uses `verify_strict`.
+//! at least one known signature must verify. Ed25519 verification is the one rule of
+//! [`crate::eddsa`] (docs/formats.md §2).
 //! The text format itself lives in [`eds_proto::note`] and [`eds_proto::checkpoint`].
 
 use ed25519_dalek::{Signature, Signer, SigningKey, VerifyingKey};
@@ -17,6 +18,8 @@ use eds_proto::note::{
 };
 use sha2::{Digest, Sha256};
 use thiserror::Error;
+
+use crate::eddsa::{self, CheckedKey};
 
 /// Signature type identifier byte for Ed25519 in the key ID derivation.
 pub const ED25519_SIGNATURE_TYPE: u8 = 0x01;
@@ -112,19 +115,26 @@ fn check_name(name: &str) -> Result<(), NoteError> {
 pub struct NoteVerifier {
     name: String,
     key: VerifyingKey,
+    checked: CheckedKey,
     key_id: [u8; NOTE_KEY_ID_LEN],
 }
 
 impl NoteVerifier {
-    /// A verifier for `name`; rejects invalid names and weak public keys.
+    /// A verifier for `name`; rejects invalid names and public keys that fail the key rules of
+    /// docs/formats.md §2 (non-canonical, small order, torsion component).
     pub fn new(name: impl Into<String>, key: VerifyingKey) -> Result<Self, NoteError> {
         let name = name.into();
         check_name(&name)?;
-        if key.is_weak() {
+        let Ok(checked) = CheckedKey::new(&key) else {
             return Err(NoteError::WeakKey { name });
-        }
+        };
         let key_id = key_id(&name, &key);
-        Ok(Self { name, key, key_id })
+        Ok(Self {
+            name,
+            key,
+            checked,
+            key_id,
+        })
     }
 
     /// The key name.
@@ -223,10 +233,7 @@ pub fn verify_note(signed: &str, verifiers: &[NoteVerifier]) -> Result<VerifiedN
             name: sig.name.clone(),
         };
         let bytes: [u8; 64] = sig.signature.as_slice().try_into().map_err(|_| bad())?;
-        let signature = Signature::from_bytes(&bytes);
-        v.key
-            .verify_strict(note.text().as_bytes(), &signature)
-            .map_err(|_| bad())?;
+        eddsa::verify(&v.checked, note.text().as_bytes(), &bytes).map_err(|_| bad())?;
         verified.push(sig.name.clone());
     }
     if verified.is_empty() {

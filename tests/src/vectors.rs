@@ -7,6 +7,8 @@
 
 use std::path::Path;
 
+pub mod sig;
+
 use ed25519_dalek::SigningKey;
 use eds_proto::checkpoint::Checkpoint;
 use eds_proto::record::{
@@ -610,6 +612,11 @@ pub fn write_all(out: &Path) {
         Some(checkpoint(DEVICE, &c, 5, &k2)),
         Some(("checkpoint_mismatch", None, None)),
     );
+
+    // crafted signatures (formats.md §2 "Signature validity")
+    for (name, desc, records, cp, code) in sig::cases(&d) {
+        case(name, desc, raw(&records), Some(cp), code);
+    }
 }
 
 /// Signs one draft linked to `prev` (keeps its sequence).

@@ -32,11 +32,9 @@ EXIT_CANNOT_RUN = 2
 
 try:
     import blake3
-    from cryptography.exceptions import InvalidSignature
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 except ImportError as missing:  # pragma: no cover - depends on the environment
     _message = (f"missing Python module {missing.name or missing}; "
-                "run: python3 -m pip install blake3 cryptography")
+                "run: python3 -m pip install blake3")
     if "--json" in sys.argv[1:]:
         print(json.dumps({"valid": None, "error": _message}))
     else:
@@ -153,19 +151,19 @@ def note_key_id(name: str, public_key: bytes) -> bytes:
 # ---------------------------------------------------------------------------------------------
 # Ed25519 (§2 "Signature validity")
 # ---------------------------------------------------------------------------------------------
-# The rule of §2: S < L, R decodes to a point that is not of small order, and the encoding of
-# [S]B - [k]A equals R byte for byte (cofactorless). The first two conditions, and the vetting
-# of public keys (canonical encoding, not of small order), are checked here. The equation is
-# left to `cryptography`, whose Ed25519 verification (OpenSSL's) computes exactly
-# [S]B - [k]A, encodes it and compares the 32 bytes with R; it also rejects S >= L itself.
+# The rule of §2 (cofactored): S < L; R is a canonical encoding of a point that is not of small
+# order; the public key A was vetted (canonical, not of small order, no torsion component); and
+# [8]([S]B - R - [k]A) is the identity, k = SHA-512(R || A || message) mod L. Implemented here in
+# plain integers (extended twisted-Edwards coordinates, RFC 8032 §5.1.4), because common
+# libraries (OpenSSL's, libsodium's) check the cofactorless equation instead.
 
 _P = 2**255 - 19
 _L = 2**252 + 27742317777372353535851937790883648493
 _D = (-121665 * pow(121666, -1, _P)) % _P
 _SQRT_M1 = pow(2, (_P - 1) // 4, _P)
-_IDENTITY = (0, 1)
 
-Point = tuple[int, int]
+Point = tuple[int, int, int, int]  # extended coordinates (X, Y, Z, T), x = X/Z, y = Y/Z
+_IDENTITY: Point = (0, 1, 1, 0)
 
 
 def decode_point(encoding: bytes) -> Point | None:
@@ -190,46 +188,75 @@ def decode_point(encoding: bytes) -> Point | None:
         return None
     if x & 1 != sign:
         x = _P - x
-    return (x, y)
+    return (x, y, 1, x * y % _P)
 
 
 def _point_add(p: Point, q: Point) -> Point:
-    """Affine twisted-Edwards addition (a = -1); complete for Ed25519."""
-    x1, y1 = p
-    x2, y2 = q
-    t = _D * x1 * x2 * y1 * y2 % _P
-    x3 = (x1 * y2 + y1 * x2) * pow(1 + t, -1, _P) % _P
-    y3 = (y1 * y2 + x1 * x2) * pow(1 - t, -1, _P) % _P
-    return (x3, y3)
+    """RFC 8032 §5.1.4 addition in extended coordinates (a = -1); complete for Ed25519."""
+    x1, y1, z1, t1 = p
+    x2, y2, z2, t2 = q
+    a = (y1 - x1) * (y2 - x2) % _P
+    b = (y1 + x1) * (y2 + x2) % _P
+    c = 2 * t1 * t2 * _D % _P
+    d = 2 * z1 * z2 % _P
+    e, f, g, h = b - a, d - c, d + c, b + a
+    return (e * f % _P, g * h % _P, f * g % _P, e * h % _P)
+
+
+def _point_neg(p: Point) -> Point:
+    x, y, z, t = p
+    return (-x % _P, y, z, -t % _P)
+
+
+def _scalar_mul(n: int, p: Point) -> Point:
+    q = _IDENTITY
+    while n > 0:
+        if n & 1:
+            q = _point_add(q, p)
+        p = _point_add(p, p)
+        n >>= 1
+    return q
+
+
+def _is_identity(p: Point) -> bool:
+    x, y, z, _ = p
+    return x % _P == 0 and (y - z) % _P == 0
+
+
+_B_Y = 4 * pow(5, -1, _P) % _P
+_BASE = decode_point(_B_Y.to_bytes(32, "little"))
 
 
 def has_small_order(p: Point) -> bool:
     """True if [8]P is the identity (P lies in the torsion subgroup)."""
-    for _ in range(3):
-        p = _point_add(p, p)
-    return p == _IDENTITY
+    return _is_identity(_scalar_mul(8, p))
 
 
 def is_usable_public_key(public_key: bytes) -> bool:
     """§2: how a public key is vetted before it becomes trusted."""
     point = decode_point(public_key)
-    return point is not None and not has_small_order(point)
+    return (point is not None and not has_small_order(point)
+            and _is_identity(_scalar_mul(_L, point)))
 
 
 def ed25519_verify(public_key: bytes, message: bytes, signature: bytes) -> bool:
     """§2 "Signature validity", for a vetted public key."""
     if len(public_key) != 32 or len(signature) != 64:
         return False
-    if int.from_bytes(signature[32:], "little") >= _L:
+    s = int.from_bytes(signature[32:], "little")
+    if s >= _L:
         return False
     r_point = decode_point(signature[:32])
     if r_point is None or has_small_order(r_point):
         return False
-    try:
-        Ed25519PublicKey.from_public_bytes(public_key).verify(signature, message)
-    except (InvalidSignature, ValueError):
+    a_point = decode_point(public_key)
+    if a_point is None:
         return False
-    return True
+    k = int.from_bytes(hashlib.sha512(signature[:32] + public_key + message).digest(),
+                       "little") % _L
+    lhs = _point_add(_scalar_mul(s, _BASE), _point_neg(_point_add(r_point,
+                                                                 _scalar_mul(k, a_point))))
+    return _is_identity(_scalar_mul(8, lhs))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,7 +3,7 @@
 
 For each case: exit status, and the failure's reason code, record index and sequence, must
 equal the expectation. Prints one line per case, then `N passed, M failed`. Exit status: 0 if
-every case passed, 1 if any failed (or none was found), 2 if the `blake3` or `cryptography`
+every case passed, 1 if any failed (or none was found), 2 if the `blake3`
 module is missing.
 """
 
@@ -21,7 +21,7 @@ VERIFIER = HERE / "eds_verify.py"
 VECTORS = HERE / ".." / ".." / "tests" / "vectors"
 TIMEOUT_SECONDS = 120
 # The modules eds_verify.py imports from outside the standard library.
-REQUIRED_MODULES = ("blake3", "cryptography.hazmat.primitives.asymmetric.ed25519")
+REQUIRED_MODULES = ("blake3",)
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ def main() -> int:
     missing = missing_modules()
     if missing:
         print(f"run_vectors: missing Python module(s) {', '.join(missing)} needed by "
-              f"eds_verify.py; run: {sys.executable} -m pip install blake3 cryptography",
+              f"eds_verify.py; run: {sys.executable} -m pip install blake3",
               file=sys.stderr)
         return 2
     case_dirs = sorted(p for p in VECTORS.resolve().iterdir() if (p / "case.json").is_file()) \

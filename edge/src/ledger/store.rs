@@ -31,7 +31,7 @@
 
 use std::path::Path;
 
-use ed25519_dalek::{Signature, VerifyingKey};
+use ed25519_dalek::VerifyingKey;
 use eds_proto::checkpoint::Checkpoint;
 use eds_proto::record::{
     DeviceId, Hash, KeyRotation, Record, RecordBody, RecordKind, GENESIS_PREV_HASH,
@@ -287,8 +287,8 @@ pub(crate) fn load_state(
             )
         })?;
     let message = RecordBody::signing_message(&last_bytes[..body_len]);
-    keys[signer]
-        .verify_strict(&message, &Signature::from_bytes(&record.signature))
+    eds_shared::eddsa::CheckedKey::new(&keys[signer])
+        .and_then(|k| eds_shared::eddsa::verify(&k, &message, &record.signature))
         .map_err(|_| {
             corrupt(
                 s,
