@@ -1,7 +1,8 @@
 //! `eds-verify`: the regulator's offline verifier of an EdgeSentry evidence bundle.
 //!
 //! ```text
-//! eds-verify BUNDLE [--pubkey HEX]... [--trusted-keys FILE] [--json]
+//! eds-verify BUNDLE [--pubkey HEX]... [--trusted-keys FILE] [--checkpoint FILE]...
+//!            [--witness-key [NAME=]HEX]... [--json]
 //! ```
 //!
 //! Exit status: 0 valid, 1 invalid (first failure: record, sequence, reason code), 2 could not
@@ -13,8 +14,12 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
-use eds_shared::bundle::verify_bundle;
+use eds_shared::bundle::{verify_bundle_with, LaterCheckpoint, VerifyOptions};
 use eds_shared::keys::{parse_public_key, KeyStatus, TrustedKeys};
+use eds_shared::note_sig::NoteVerifier;
+
+/// Key name of a `--witness-key` given without one (the cloud's default `cloud_name`).
+const DEFAULT_WITNESS_NAME: &str = "edgesentry/cloud";
 
 /// Verify an EdgeSentry evidence bundle offline.
 #[derive(Debug, Parser)]
@@ -28,6 +33,15 @@ struct Args {
     /// A trusted-keys file: one `<hex> [active|revoked]` per line, `#` comments.
     #[arg(long, value_name = "FILE")]
     trusted_keys: Option<PathBuf>,
+    /// A later signed checkpoint of the device, or the cloud's receipt (the note, or the JSON
+    /// answer of POST /v1/devices/{device}/checkpoints), obtained outside the bundle: the
+    /// bundle must hold every record it covers, with the same history (repeatable).
+    #[arg(long = "checkpoint", value_name = "FILE")]
+    checkpoints: Vec<PathBuf>,
+    /// A witness (cloud) key, `[NAME=]HEX` (name defaults to `edgesentry/cloud`): every
+    /// --checkpoint must also carry a valid signature by one of these (repeatable).
+    #[arg(long = "witness-key", value_name = "[NAME=]HEX")]
+    witness_keys: Vec<String>,
     /// Print the verdict as one JSON object.
     #[arg(long)]
     json: bool,
@@ -57,6 +71,15 @@ fn main() -> ExitCode {
     }
 }
 
+fn witness(spec: &str) -> anyhow::Result<NoteVerifier> {
+    let (name, hex) = match spec.rsplit_once('=') {
+        Some((name, hex)) => (name, hex),
+        None => (DEFAULT_WITNESS_NAME, spec),
+    };
+    let key = parse_public_key(hex)?;
+    Ok(NoteVerifier::new(name, key)?)
+}
+
 fn run(args: &Args) -> anyhow::Result<bool> {
     let mut trust = TrustedKeys::new();
     for k in &args.pubkeys {
@@ -73,12 +96,28 @@ fn run(args: &Args) -> anyhow::Result<bool> {
             trust.insert(*key, *status);
         }
     }
-    let report = verify_bundle(&args.bundle, &trust)?;
+    let mut opts = VerifyOptions::default();
+    for w in &args.witness_keys {
+        opts.witnesses
+            .push(witness(w).with_context(|| format!("--witness-key {w}"))?);
+    }
+    for path in &args.checkpoints {
+        opts.later_checkpoints.push(LaterCheckpoint::read(path)?);
+    }
+    let report = verify_bundle_with(&args.bundle, &trust, &opts)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else if report.valid {
+        let later = if report.later_checkpoint_sizes.is_empty() {
+            String::new()
+        } else {
+            format!(
+                ", consistent with the later checkpoint(s) of size {:?}",
+                report.later_checkpoint_sizes
+            )
+        };
         println!(
-            "valid: {} records from device {}, head sequence {} hash {}, merkle root {}, checkpoint size {}",
+            "valid: {} records from device {}, head sequence {} hash {}, merkle root {}, checkpoint size {}{later}",
             report.records_verified,
             report.device_id.as_deref().unwrap_or("?"),
             report.head_sequence.unwrap_or(0),
