@@ -69,16 +69,28 @@ impl Gate {
                 message: format!("no records stored for {device:?}"),
             });
         }
-        let keys = self
+        let chain_keys = self
             .with_state(device, |v| v.signing_keys().to_vec())
             .await?;
         let checkpoint = self
             .latest_checkpoint(device, Some(records.len() as u64))
             .await?;
+        // The keys that signed the exported records only (in order of first use): with `to`
+        // before a rotation, a later key is not part of this bundle's chain, and eds-verify
+        // rejects a bundle listing it (`manifest_mismatch`, docs/formats.md §5.3).
+        let mut keys = Vec::new();
         let mut blob_hashes = Vec::new();
         for r in &records {
             if let Ok((rec, _)) = Record::decode(r) {
                 blob_hashes.extend(rec.body.blobs.iter().map(|b| b.blake3));
+                if let Some(k) = chain_keys
+                    .iter()
+                    .find(|k| eds_shared::keys::key_id(k) == rec.body.key_id)
+                {
+                    if !keys.contains(k) {
+                        keys.push(*k);
+                    }
+                }
             }
         }
         blob_hashes.sort();

@@ -47,6 +47,15 @@ async fn fetch_and_verify_bundle(
     app: &axum::Router,
     d: &Device,
 ) -> eds_shared::bundle::BundleReport {
+    fetch_and_verify_bundle_with(app, d, &Default::default()).await
+}
+
+/// [`fetch_and_verify_bundle`], checked against later checkpoints too.
+async fn fetch_and_verify_bundle_with(
+    app: &axum::Router,
+    d: &Device,
+    opts: &eds_shared::bundle::VerifyOptions,
+) -> eds_shared::bundle::BundleReport {
     let (s, tar) = call(app, "GET", &format!("/v1/devices/{}/bundle", d.id), vec![]).await;
     assert_eq!(s, StatusCode::OK);
     let out = tempfile::tempdir().unwrap();
@@ -55,7 +64,8 @@ async fn fetch_and_verify_bundle(
         .unwrap();
     let mut trust = TrustedKeys::new();
     trust.insert(d.key.verifying_key(), KeyStatus::Active);
-    let report = eds_shared::bundle::verify_bundle(&out.path().join("bundle"), &trust).unwrap();
+    let report =
+        eds_shared::bundle::verify_bundle_with(&out.path().join("bundle"), &trust, opts).unwrap();
     assert!(report.valid, "{:?}", report.failure);
     report
 }
@@ -141,6 +151,12 @@ async fn happy_path_duplicates_blobs_receipt_bundle_and_restart() {
     .await;
     assert_eq!(s, StatusCode::OK, "{v}");
     assert_eq!(v["size"], 5);
+    let receipt_json = v.to_string();
+    let witness = eds_shared::note_sig::NoteVerifier::new(
+        v["cloud_name"].as_str().unwrap(),
+        eds_shared::keys::parse_public_key(v["cloud_public_key"].as_str().unwrap()).unwrap(),
+    )
+    .unwrap();
     let receipt = v["checkpoint"].as_str().unwrap();
     assert!(receipt.contains("— edgesentry/cloud/test "), "{receipt}");
     let (s, text) = call(&app, "GET", "/v1/devices/robot-7/checkpoint", vec![]).await;
@@ -163,6 +179,18 @@ async fn happy_path_duplicates_blobs_receipt_bundle_and_restart() {
     // Bundle export → eds-verify's library says valid with the device key.
     let report = fetch_and_verify_bundle(&app, &d).await;
     assert_eq!(report.records_verified, 5);
+    // ... and is consistent with the receipt, given as the JSON answer, witnessed by the cloud
+    // key (eds-verify --checkpoint receipt.json --witness-key NAME=HEX).
+    let opts = eds_shared::bundle::VerifyOptions {
+        later_checkpoints: vec![eds_shared::bundle::LaterCheckpoint::from_text(
+            "receipt.json",
+            &receipt_json,
+        )
+        .unwrap()],
+        witnesses: vec![witness],
+    };
+    let report = fetch_and_verify_bundle_with(&app, &d, &opts).await;
+    assert_eq!(report.later_checkpoint_sizes, vec![5]);
 
     // Restart: a new gate over the same store rebuilds the head from the store.
     let app2 = router(local_gate(dir.path(), &[d.registry_entry("active")]));
