@@ -199,6 +199,12 @@ pub struct Expect {
     pub sequence: Option<u64>,
     /// Expected position of the failing record in records.bin.
     pub index: Option<usize>,
+    /// Files beside `bundle/` passed as `--checkpoint` (later checkpoints or receipts), in order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub checkpoints: Vec<String>,
+    /// Values passed as `--witness-key` (`[NAME=]HEX`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub witness_keys: Vec<String>,
 }
 
 fn hexkey(seed: [u8; 32]) -> String {
@@ -230,6 +236,8 @@ pub fn write_all(out: &Path) {
             code: code.map(|c| c.0.to_string()),
             index: code.and_then(|c| c.1),
             sequence: code.and_then(|c| c.2),
+            checkpoints: Vec::new(),
+            witness_keys: Vec::new(),
         };
         write_expect(&dir, &e);
         dir
@@ -579,7 +587,10 @@ pub fn write_all(out: &Path) {
     std::fs::write(&p, &b).expect("records");
     case("valid_stale_checkpoint", "valid: the checkpoint covers only the first 4 of 5 records (the last one is not protected against withholding)", raw(&chain), Some(checkpoint(DEVICE, &chain, 4, &k2)), None);
     let last_rot = sign_chain(&d[..3], &schedule);
-    case("valid_rotation_last", "valid: the chain ends with the rotation; the checkpoint is signed by the new key K2, which has signed no record yet", raw(&last_rot), Some(checkpoint(DEVICE, &last_rot, 3, &k2)), None);
+    let dir = case("valid_rotation_last", "valid: the chain ends with the rotation; the checkpoint is signed by the new key K2, which has signed no record yet", raw(&last_rot), Some(checkpoint(DEVICE, &last_rot, 3, &k2)), None);
+    // Only the blobs its three records reference (an unreferenced blob is `unknown_file`).
+    let summary = hex::encode(d[4].body.blobs[0].blake3);
+    std::fs::remove_file(dir.join("bundle/blobs").join(summary)).expect("rm blob");
 
     // checkpoint
     case(
@@ -609,6 +620,267 @@ pub fn write_all(out: &Path) {
         raw(&chain),
         Some(checkpoint(DEVICE, &c, 5, &k2)),
         Some(("checkpoint_mismatch", None, None)),
+    );
+
+    write_unsigned_part_cases(out);
+    write_later_checkpoint_cases(out);
+}
+
+/// Seed of the cloud's countersigning (witness) key.
+pub const CLOUD_SEED: [u8; 32] = [0x0c; 32];
+/// The cloud's signed-note key name.
+pub const CLOUD_NAME: &str = "edgesentry/cloud";
+
+/// Writes the valid bundle into `out/<name>/bundle` and its `case.json`; returns the case folder.
+fn valid_case(out: &Path, name: &str, desc: &str, code: Option<&str>) -> std::path::PathBuf {
+    let d = drafts(DEVICE);
+    let chain = sign_chain(&d, &schedule);
+    let raw: Vec<Vec<u8>> = chain.iter().map(|r| r.bytes.clone()).collect();
+    let cp = checkpoint(DEVICE, &chain, 5, &SigningKey::from_bytes(&K2_SEED));
+    let dir = out.join(name);
+    write_bundle(&dir.join("bundle"), &raw, &d, Some(&cp));
+    write_expect(
+        &dir,
+        &Expect {
+            description: desc.into(),
+            pubkeys: vec![hexkey(K1_SEED)],
+            trusted_keys_file: false,
+            exit: if code.is_some() { 1 } else { 0 },
+            code: code.map(str::to_string),
+            sequence: None,
+            index: None,
+            checkpoints: Vec::new(),
+            witness_keys: Vec::new(),
+        },
+    );
+    dir
+}
+
+/// The bundle's unsigned parts (manifest.json, keys/, README.txt) altered, and files that do
+/// not belong in a bundle: each is cross-checked against the verified chain (docs/formats.md §6).
+pub fn write_unsigned_part_cases(out: &Path) {
+    let manifest = |dir: &Path| dir.join("bundle").join(eds_shared::bundle::MANIFEST_FILE);
+    let edit_manifest = |dir: &Path, f: &dyn Fn(&mut serde_json::Value)| {
+        let p = manifest(dir);
+        let mut v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&p).expect("manifest")).expect("json");
+        f(&mut v);
+        std::fs::write(&p, serde_json::to_string_pretty(&v).expect("json") + "\n")
+            .expect("manifest");
+    };
+    let dir = valid_case(
+        out,
+        "manifest_records_mismatch",
+        "manifest.json states 6 records; the chain holds 5",
+        Some("manifest_mismatch"),
+    );
+    edit_manifest(&dir, &|v| v["records"] = 6.into());
+    let dir = valid_case(
+        out,
+        "manifest_not_json",
+        "manifest.json is not JSON",
+        Some("manifest_mismatch"),
+    );
+    std::fs::write(manifest(&dir), "records: 5\n").expect("manifest");
+    let dir = valid_case(
+        out,
+        "manifest_foreign_key",
+        "manifest.json lists the attacker key KX among public_keys (and keys/ holds it)",
+        Some("manifest_mismatch"),
+    );
+    edit_manifest(&dir, &|v| {
+        v["public_keys"]
+            .as_array_mut()
+            .expect("array")
+            .push(hexkey(KX_SEED).into())
+    });
+    let kx = SigningKey::from_bytes(&KX_SEED).verifying_key();
+    let kx_file = format!("{}.pub", hex::encode(key_id(&kx)));
+    std::fs::write(
+        dir.join("bundle/keys").join(&kx_file),
+        format!("{}\n", hexkey(KX_SEED)),
+    )
+    .expect("key");
+    let dir = valid_case(
+        out,
+        "manifest_unknown_field",
+        "manifest.json gains a field eds-verify cannot check (\"device_id\": \"vessel-99\")",
+        Some("manifest_mismatch"),
+    );
+    edit_manifest(&dir, &|v| v["device_id"] = "vessel-99".into());
+    let dir = valid_case(
+        out,
+        "key_file_altered",
+        "keys/<K2 id>.pub holds the attacker key KX instead of K2",
+        Some("key_file_mismatch"),
+    );
+    let k2 = SigningKey::from_bytes(&K2_SEED).verifying_key();
+    std::fs::write(
+        dir.join("bundle/keys")
+            .join(format!("{}.pub", hex::encode(key_id(&k2)))),
+        format!("{}\n", hexkey(KX_SEED)),
+    )
+    .expect("key");
+    let dir = valid_case(
+        out,
+        "key_file_extra",
+        "keys/ holds the attacker key KX (under its own key id), the manifest does not list it",
+        Some("key_file_mismatch"),
+    );
+    std::fs::write(
+        dir.join("bundle/keys").join(&kx_file),
+        format!("{}\n", hexkey(KX_SEED)),
+    )
+    .expect("key");
+    let dir = valid_case(
+        out,
+        "readme_altered",
+        "README.txt tells the regulator to verify with the attacker key",
+        Some("readme_mismatch"),
+    );
+    std::fs::write(
+        dir.join("bundle/README.txt"),
+        format!("Verify with: eds-verify THIS_FOLDER --pubkey {}\n", hexkey(KX_SEED)),
+    )
+    .expect("readme");
+    let dir = valid_case(
+        out,
+        "unknown_file",
+        "an unexplained file notes.txt beside records.bin",
+        Some("unknown_file"),
+    );
+    std::fs::write(dir.join("bundle/notes.txt"), "all fine\n").expect("extra file");
+    let dir = valid_case(
+        out,
+        "unknown_blob",
+        "blobs/ holds a blob no record references",
+        Some("unknown_file"),
+    );
+    let extra = b"an attachment no record commits to";
+    std::fs::write(
+        dir.join("bundle/blobs").join(hex::encode(blob_hash(extra))),
+        extra,
+    )
+    .expect("extra blob");
+    let dir = valid_case(
+        out,
+        "valid_minimal",
+        "valid: only records.bin, blobs/ and checkpoint.txt (manifest.json, keys/ and README.txt are optional)",
+        None,
+    );
+    let b = dir.join("bundle");
+    std::fs::remove_file(b.join("manifest.json")).expect("rm");
+    std::fs::remove_file(b.join("README.txt")).expect("rm");
+    std::fs::remove_dir_all(b.join("keys")).expect("rm");
+}
+
+/// A receipt as the cloud answers `POST /v1/devices/{device}/checkpoints`: the device's
+/// checkpoint with the cloud's signature added.
+pub fn receipt(device: &str, records: &[SignedRecord], size: usize, key: &SigningKey) -> String {
+    let note = checkpoint(device, records, size, key);
+    let cloud = SigningKey::from_bytes(&CLOUD_SEED);
+    let cosigned = eds_shared::note_sig::add_signature(&note, CLOUD_NAME, &cloud).expect("cosign");
+    let leaves: Vec<_> = records[..size]
+        .iter()
+        .map(|r| merkle::leaf_hash(&r.hash))
+        .collect();
+    let v = serde_json::json!({
+        "device_id": device,
+        "size": size,
+        "root": hex::encode(merkle::root(&leaves)),
+        "checkpoint": cosigned,
+        "cloud_public_key": hex::encode(cloud.verifying_key().as_bytes()),
+        "cloud_name": CLOUD_NAME,
+    });
+    serde_json::to_string_pretty(&v).expect("json") + "\n"
+}
+
+/// A bundle checked against later checkpoints and receipts given with `--checkpoint`.
+pub fn write_later_checkpoint_cases(out: &Path) {
+    let d = drafts(DEVICE);
+    let chain = sign_chain(&d, &schedule);
+    let k2 = SigningKey::from_bytes(&K2_SEED);
+    let witness = format!(
+        "{CLOUD_NAME}={}",
+        hex::encode(SigningKey::from_bytes(&CLOUD_SEED).verifying_key().as_bytes())
+    );
+    let set_later = |dir: &Path, files: &[(&str, String)], witnesses: Vec<String>| {
+        for (name, text) in files {
+            std::fs::write(dir.join(name), text).expect("later checkpoint");
+        }
+        let mut e = read_expect(dir);
+        e.checkpoints = files.iter().map(|(n, _)| n.to_string()).collect();
+        e.witness_keys = witnesses;
+        write_expect(dir, &e);
+    };
+    let dir = valid_case(
+        out,
+        "valid_later_checkpoints",
+        "valid: consistent with a countersigned checkpoint of size 3 (the note) and the cloud's receipt of size 5 (the JSON answer), witness key given",
+        None,
+    );
+    set_later(
+        &dir,
+        &[
+            (
+                "later-checkpoint.txt",
+                eds_shared::note_sig::add_signature(
+                    &checkpoint(DEVICE, &chain, 3, &k2),
+                    CLOUD_NAME,
+                    &SigningKey::from_bytes(&CLOUD_SEED),
+                )
+                .expect("cosign"),
+            ),
+            ("receipt.json", receipt(DEVICE, &chain, 5, &k2)),
+        ],
+        vec![witness.clone()],
+    );
+
+    // Withheld: a bundle of the first 4 records with its own (older) checkpoint of size 4 is
+    // valid on its own; the receipt of size 5 shows the fifth record was withheld.
+    let dir = out.join("later_checkpoint_withheld");
+    let raw: Vec<Vec<u8>> = chain[..4].iter().map(|r| r.bytes.clone()).collect();
+    write_bundle(
+        &dir.join("bundle"),
+        &raw,
+        &d[..4],
+        Some(&checkpoint(DEVICE, &chain, 4, &k2)),
+    );
+    write_expect(
+        &dir,
+        &Expect {
+            description: "the last record withheld and the bundle's own checkpoint rolled back to size 4; the cloud's receipt of size 5 reveals it".into(),
+            pubkeys: vec![hexkey(K1_SEED)],
+            trusted_keys_file: false,
+            exit: 1,
+            code: Some("records_withheld".into()),
+            sequence: None,
+            index: None,
+            checkpoints: Vec::new(),
+            witness_keys: Vec::new(),
+        },
+    );
+    set_later(
+        &dir,
+        &[("receipt.json", receipt(DEVICE, &chain, 5, &k2))],
+        vec![witness.clone()],
+    );
+
+    // Forked: a validly signed other history (record 3 differs) in a later checkpoint of size 4.
+    let mut body3 = chain[3].record.body.clone();
+    body3.payload = br#"{"deviation_mm":3.0,"class":"none"}"#.to_vec();
+    let mut other = chain.clone();
+    other[3] = sign_one(&body3, &k2);
+    let dir = valid_case(
+        out,
+        "later_checkpoint_fork",
+        "a later device checkpoint of size 4 over another history (record 3 differs): the bundle is not the history the checkpoint saw",
+        Some("checkpoint_mismatch"),
+    );
+    set_later(
+        &dir,
+        &[("later-checkpoint.txt", checkpoint(DEVICE, &other, 4, &k2))],
+        Vec::new(),
     );
 }
 

@@ -71,6 +71,14 @@ fn eds_verify_gives_every_case_its_expected_verdict() {
             args.push("--trusted-keys".into());
             args.push(dir.join("trusted-keys.txt").display().to_string());
         }
+        for c in &e.checkpoints {
+            args.push("--checkpoint".into());
+            args.push(dir.join(c).display().to_string());
+        }
+        for w in &e.witness_keys {
+            args.push("--witness-key".into());
+            args.push(w.clone());
+        }
         let argv: Vec<&str> = args.iter().map(String::as_str).collect();
         let out = eds_tests::run("eds-verify", &argv);
         let name = dir.file_name().unwrap().to_string_lossy().to_string();

@@ -22,6 +22,7 @@ import os
 import re
 import stat
 import sys
+import errno
 import unicodedata
 from dataclasses import dataclass, field
 from typing import Iterator
@@ -69,6 +70,11 @@ CHECKPOINT_MISSING = "checkpoint_missing"
 CHECKPOINT_INVALID = "checkpoint_invalid"
 RECORDS_WITHHELD = "records_withheld"
 CHECKPOINT_MISMATCH = "checkpoint_mismatch"
+NON_REGULAR_FILE = "non_regular_file"
+UNKNOWN_FILE = "unknown_file"
+MANIFEST_MISMATCH = "manifest_mismatch"
+KEY_FILE_MISMATCH = "key_file_mismatch"
+README_MISMATCH = "readme_mismatch"
 
 MESSAGES = {
     TRUNCATED: "input ends early",
@@ -92,6 +98,11 @@ MESSAGES = {
     CHECKPOINT_INVALID: "checkpoint is not a valid signed checkpoint of this device",
     RECORDS_WITHHELD: "the checkpoint commits to more records than the bundle holds",
     CHECKPOINT_MISMATCH: "checkpoint root differs from the records' Merkle root",
+    NON_REGULAR_FILE: "a bundle entry is not a regular file (or folder) where one is expected",
+    UNKNOWN_FILE: "the bundle holds an entry §6 does not explain",
+    MANIFEST_MISMATCH: "manifest.json contradicts the verified chain or is malformed",
+    KEY_FILE_MISMATCH: "keys/ contradicts the verified chain or manifest.json",
+    README_MISMATCH: "README.txt is not the fixed text",
 }
 
 
@@ -482,7 +493,9 @@ def _io_error(path: str, error: OSError) -> CannotRun:
 
 def is_regular_file(path: str) -> bool | None:
     """True for a regular file, False for anything else that exists, None if nothing is there.
-    Checked before opening, so that e.g. a FIFO is never opened."""
+    Follows symbolic links: for the caller's own files (keys, later checkpoints), not for
+    bundle entries (see `bundle_entry_kind`). Checked before opening, so that e.g. a FIFO is
+    never opened."""
     try:
         mode = os.stat(path).st_mode
     except (FileNotFoundError, NotADirectoryError):
@@ -490,6 +503,68 @@ def is_regular_file(path: str) -> bool | None:
     except OSError as e:
         raise _io_error(path, e) from None
     return stat.S_ISREG(mode)
+
+
+def describe_mode(mode: int) -> str:
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    return "not a regular file"
+
+
+class NotRegular(Exception):
+    """Internal: a bundle entry is not a regular file (§6): `non_regular_file`."""
+
+
+def open_bundle_file(path: str) -> tuple[int, int] | None:
+    """(file descriptor, length) of a regular file inside the bundle, None if nothing is there;
+    NotRegular for anything else. Never follows a symbolic link and never opens a FIFO or
+    device: the type is checked with lstat first, the open uses O_NOFOLLOW | O_NONBLOCK, and
+    the opened file's type is checked again (§6)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except OSError as e:
+        raise _io_error(path, e) from None
+    if not stat.S_ISREG(mode):
+        raise NotRegular(f"{path} is {describe_mode(mode)}, not a regular file")
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise NotRegular(f"{path} is a symbolic link, not a regular file") from None
+        raise _io_error(path, e) from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise NotRegular(f"{path} is {describe_mode(st.st_mode)}, not a regular file")
+    return fd, st.st_size
+
+
+def read_bundle_file(path: str, limit: int) -> bytes | None:
+    """At most `limit` bytes of a regular bundle file (None if missing; NotRegular)."""
+    opened = open_bundle_file(path)
+    if opened is None:
+        return None
+    fd, _ = opened
+    try:
+        with os.fdopen(fd, "rb") as f:
+            return f.read(limit)
+    except OSError as e:
+        raise _io_error(path, e) from None
 
 
 def read_file(path: str, limit: int = -1) -> bytes:
@@ -576,18 +651,30 @@ class BlobStore:
     directory: str
 
     def check(self, blob: BlobDescriptor) -> str | None:
-        """The §5 step-8 code for this descriptor, or None. A blob that exists but cannot be
-        read (including a blobs/ entry that is not a regular file) is `io_error`: CannotRun."""
-        path = os.path.join(self.directory, blob.blake3.hex())
-        regular = is_regular_file(path)
-        if regular is None:
+        """The §5 step-8 code for this descriptor, or None. A blobs/ entry (or blobs/ itself)
+        that is not a regular file (folder) raises NotRegular; one that cannot be read is
+        `io_error`: CannotRun. The length (from the file's metadata) is compared before the
+        content is hashed."""
+        try:
+            mode = os.lstat(self.directory).st_mode
+        except FileNotFoundError:
             return BLOB_MISSING
-        if not regular:
-            raise CannotRun(f"io_error: {path} is not a regular file")
+        except OSError as e:
+            raise _io_error(self.directory, e) from None
+        if not stat.S_ISDIR(mode):
+            raise NotRegular(f"blobs is {describe_mode(mode)}, not a directory")
+        path = os.path.join(self.directory, blob.blake3.hex())
+        opened = open_bundle_file(path)
+        if opened is None:
+            return BLOB_MISSING
+        fd, size = opened
+        if size != blob.length:
+            os.close(fd)
+            return BLOB_LENGTH_MISMATCH
         hasher = blake3.blake3()
         length = 0
         try:
-            with open(path, "rb") as f:
+            with os.fdopen(fd, "rb") as f:
                 while chunk := f.read(1 << 20):
                     length += len(chunk)
                     if length > blob.length:
@@ -762,7 +849,10 @@ def verify_chain(stream: bytes, state: ChainState, blobs: BlobStore) -> Failure 
             record = decode_record(frame)
         except DecodeError as e:
             return Failure(e.code, None if e.in_header else index, None, e.detail)
-        failure = check_record(state, record, blobs)
+        try:
+            failure = check_record(state, record, blobs)
+        except NotRegular as e:
+            return Failure(NON_REGULAR_FILE, index, record.sequence, str(e))
         if failure is not None:
             return failure
         state.accept(record)
@@ -960,9 +1050,10 @@ def checkpoint_signer_keys(state: ChainState) -> list[bytes]:
 
 def read_checkpoint_file(path: str) -> bytes | None:
     """At most MAX_NOTE_LEN + 1 bytes (enough to see the note is too long), or None when the
-    file is missing, unreadable or not a regular file (all `checkpoint_missing`, §5)."""
+    file is missing or unreadable (`checkpoint_missing`, §5); NotRegular when it is not a
+    regular file (`non_regular_file`)."""
     try:
-        return read_file(path, MAX_NOTE_LEN + 1)
+        return read_bundle_file(path, MAX_NOTE_LEN + 1)
     except CannotRun:
         return None
 
@@ -979,7 +1070,10 @@ def verify_bundle_checkpoint(path: str, state: ChainState) -> CheckpointResult:
     def fail(code: str, detail: str = "") -> CheckpointResult:
         return CheckpointResult(Failure(code, None, None, detail))
 
-    raw = read_checkpoint_file(path)
+    try:
+        raw = read_checkpoint_file(path)
+    except NotRegular as e:
+        return fail(NON_REGULAR_FILE, str(e))
     if raw is None:
         return fail(CHECKPOINT_MISSING)
     note = parse_signed_note(raw)
@@ -1007,29 +1101,272 @@ def verify_bundle_checkpoint(path: str, state: ChainState) -> CheckpointResult:
 # Bundle (§6)
 # ---------------------------------------------------------------------------------------------
 
+# ---------------------------------------------------------------------------------------------
+# Later checkpoints and receipts (§5.2)
+# ---------------------------------------------------------------------------------------------
+
+MAX_RECEIPT_LEN = 1 << 20
+DEFAULT_WITNESS_NAME = "edgesentry/cloud"
+
+
+@dataclass(frozen=True)
+class LaterCheckpoint:
+    source: str
+    note: bytes
+
+
+def read_later_checkpoint(path: str) -> LaterCheckpoint:
+    """§5.2: a signed checkpoint note, or the cloud's receipt (a JSON object whose string field
+    `checkpoint` is the note). The caller's own file: a link is followed, but it must be a
+    regular file of at most 1 MiB; anything else is CannotRun."""
+    if not is_regular_file(path):
+        raise CannotRun(f"--checkpoint {path} is missing or not a regular file")
+    raw = read_file(path, MAX_RECEIPT_LEN + 1)
+    if len(raw) > MAX_RECEIPT_LEN:
+        raise CannotRun(f"--checkpoint {path}: more than {MAX_RECEIPT_LEN} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CannotRun(f"--checkpoint {path}: not UTF-8") from None
+    if text.lstrip().startswith("{"):
+        try:
+            receipt = json.loads(text)
+        except ValueError as e:
+            raise CannotRun(f"--checkpoint {path}: receipt is not JSON ({e})") from None
+        note = receipt.get("checkpoint") if isinstance(receipt, dict) else None
+        if not isinstance(note, str):
+            raise CannotRun(f"--checkpoint {path}: receipt has no string field 'checkpoint'")
+        return LaterCheckpoint(path, note.encode("utf-8"))
+    return LaterCheckpoint(path, raw)
+
+
+def parse_witness_key(spec: str) -> tuple[str, bytes]:
+    """`[NAME=]HEX`, split at the last `=`; the name defaults to edgesentry/cloud."""
+    name, _, hex_key = spec.rpartition("=")
+    name = name or DEFAULT_WITNESS_NAME
+    if not is_valid_key_name(name):
+        raise CannotRun(f"--witness-key {spec}: not a valid key name {name!r}")
+    return name, parse_public_key_hex(hex_key, f"--witness-key {spec}")
+
+
+def check_later_checkpoint(later: LaterCheckpoint, state: ChainState,
+                           witnesses: list[tuple[str, bytes]]) -> Failure | int:
+    """The tree size when the bundle is consistent with it; a Failure (index and sequence
+    null) when the bundle withholds records it covers or holds another history; CannotRun
+    when it does not verify (it is the caller's input)."""
+    src = later.source
+    note = parse_signed_note(later.note)
+    checkpoint = parse_checkpoint(note.text) if note is not None else None
+    if checkpoint is None:
+        raise CannotRun(f"--checkpoint {src}: not a signed checkpoint")
+    name = checkpoint_key_name(state.records[0].device_id)
+    if checkpoint.origin != name or not verify_note(note, name, checkpoint_signer_keys(state)):
+        raise CannotRun(f"--checkpoint {src}: not a checkpoint of {name!r} signed by a trusted "
+                        "key or a key of the bundle's chain")
+    if witnesses:
+        names = {n for n, _ in witnesses}
+        if not any(verify_note(note, n, [k for m, k in witnesses if m == n]) for n in names):
+            raise CannotRun(f"--checkpoint {src}: no valid signature by a --witness-key")
+    if checkpoint.size > len(state.records):
+        return Failure(RECORDS_WITHHELD, None, None,
+                       f"the later checkpoint {src} commits to {checkpoint.size} records, "
+                       f"the bundle holds {len(state.records)}")
+    if checkpoint.size == 0:
+        return Failure(CHECKPOINT_MISMATCH, None, None, f"{src}: checkpoint of size 0")
+    if records_root(state.records[:checkpoint.size]) != checkpoint.root_hash:
+        return Failure(CHECKPOINT_MISMATCH, None, None,
+                       f"the later checkpoint {src} commits to another history")
+    return checkpoint.size
+
+
+# ---------------------------------------------------------------------------------------------
+# The bundle's unsigned parts and layout (§6)
+# ---------------------------------------------------------------------------------------------
+
+README_LEN = 1236
+README_BLAKE3 = "82539c5c8a0d19851864f29ab419d25a4bd5d6b6dbd93e8bb80e350f0ebe4922"
+MANIFEST_FORMAT = "edgesentry-evidence-bundle"
+MANIFEST_VERSION = 1
+MANIFEST_NOTE = "informational only; eds-verify trusts only the keys given on its command line"
+MANIFEST_FIELDS = ("format", "version", "records", "public_keys", "note")
+MAX_MANIFEST_LEN = 1 << 20
+BUNDLE_FILES = ("README.txt", "checkpoint.txt", "manifest.json", "records.bin")
+BUNDLE_DIRS = ("blobs", "keys")
+_LOWER_HEX_RE = re.compile(rb"[0-9a-f]+")
+
+
+def _lower_hex(name: bytes, length: int) -> bool:
+    return len(name) == length and _LOWER_HEX_RE.fullmatch(name) is not None
+
+
+def _entries(directory: str) -> list[tuple[bytes, int]]:
+    """(name, lstat mode) of each entry, sorted by name byte-wise."""
+    try:
+        names = sorted(os.listdir(os.fsencode(directory)))
+        return [(n, os.lstat(os.path.join(os.fsencode(directory), n)).st_mode) for n in names]
+    except OSError as e:
+        raise _io_error(directory, e) from None
+
+
+def _check_manifest(raw: bytes, state: ChainState, allowed: list[bytes]) -> list[bytes] | str:
+    """The keys manifest.json lists, or why it contradicts the chain."""
+    try:
+        manifest = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        return f"not JSON ({e})"
+    if not isinstance(manifest, dict):
+        return "not a JSON object"
+    for k in manifest:
+        if k not in MANIFEST_FIELDS:
+            return f"unknown field {k!r}"
+    for k in MANIFEST_FIELDS:
+        if k not in manifest:
+            return f"no field {k!r}"
+    def is_int(v: object) -> bool:
+        return type(v) is int
+    if manifest["format"] != MANIFEST_FORMAT:
+        return f"format is {manifest['format']!r}"
+    if not is_int(manifest["version"]) or manifest["version"] != MANIFEST_VERSION:
+        return f"version is {manifest['version']!r}"
+    if not is_int(manifest["records"]) or manifest["records"] != len(state.records):
+        return f"states {manifest['records']!r} records, the chain holds {len(state.records)}"
+    if manifest["note"] != MANIFEST_NOTE:
+        return "note is not the fixed text"
+    if not isinstance(manifest["public_keys"], list):
+        return "public_keys is not an array"
+    keys: list[bytes] = []
+    for entry in manifest["public_keys"]:
+        if not isinstance(entry, str) or not _lower_hex(entry.encode(), 64):
+            return f"public_keys entry {entry!r} is not 64 lower-case hex digits"
+        key = bytes.fromhex(entry)
+        if key not in allowed:
+            return f"lists key {entry}, which signed no record and is not the key in force"
+        if key in keys:
+            return f"lists key {entry} twice"
+        keys.append(key)
+    for key in state.signer_keys().values():
+        if key not in keys:
+            return f"does not list key {key.hex()}, which signed records"
+    return keys
+
+
+def check_layout(bundle: str, state: ChainState) -> Failure | None:
+    """§6 after the evidence verified, in this order: top-level entries (byte order of names),
+    README.txt, manifest.json, keys/ (byte order) and its agreement with the manifest, blobs/
+    (byte order). Failures have index and sequence null."""
+    def fail(code: str, detail: str) -> Failure:
+        return Failure(code, None, None, detail)
+
+    for name, mode in _entries(bundle):
+        text = name.decode("utf-8", "replace")
+        if name.decode("utf-8", "replace") in BUNDLE_FILES and name.isascii():
+            if not stat.S_ISREG(mode):
+                return fail(NON_REGULAR_FILE, f"{text} is {describe_mode(mode)}")
+        elif name.isascii() and text in BUNDLE_DIRS:
+            if not stat.S_ISDIR(mode):
+                return fail(NON_REGULAR_FILE, f"{text} is {describe_mode(mode)}, not a directory")
+        else:
+            return fail(UNKNOWN_FILE, f"{text!r} is not part of an evidence bundle")
+    try:
+        readme = read_bundle_file(os.path.join(bundle, "README.txt"), README_LEN + 1)
+        if readme is not None and (len(readme) != README_LEN
+                                   or blake3_hash(readme).hex() != README_BLAKE3):
+            return fail(README_MISMATCH, "README.txt is not the fixed text")
+        allowed = list(state.signer_keys().values())
+        current = state.public_key(state.current_key_id)
+        if current not in allowed:
+            allowed.append(current)
+        raw = read_bundle_file(os.path.join(bundle, "manifest.json"), MAX_MANIFEST_LEN + 1)
+    except NotRegular as e:
+        return fail(NON_REGULAR_FILE, str(e))
+    manifest_keys = None
+    if raw is not None:
+        if len(raw) > MAX_MANIFEST_LEN:
+            return fail(MANIFEST_MISMATCH, "manifest.json larger than 1 MiB")
+        checked = _check_manifest(raw, state, allowed)
+        if isinstance(checked, str):
+            return fail(MANIFEST_MISMATCH, f"manifest.json: {checked}")
+        manifest_keys = checked
+    listed: list[bytes] = []
+    keys_dir = os.path.join(bundle, "keys")
+    if os.path.isdir(keys_dir) and not os.path.islink(keys_dir):
+        for name, _ in _entries(keys_dir):
+            rel = "keys/" + name.decode("utf-8", "replace")
+            if not (name.endswith(b".pub") and _lower_hex(name[:-4], 32)):
+                return fail(UNKNOWN_FILE, f"{rel!r} is not part of an evidence bundle")
+            try:
+                content = read_bundle_file(os.path.join(keys_dir, name.decode()), 66)
+            except NotRegular as e:
+                return fail(NON_REGULAR_FILE, str(e))
+            if content is None:
+                continue
+            key = bytes.fromhex(content[:64].decode()) \
+                if len(content) == 65 and content.endswith(b"\n") and _lower_hex(content[:64], 64) \
+                else None
+            if key is None or key not in allowed:
+                return fail(KEY_FILE_MISMATCH, f"{rel} does not hold a key of the chain")
+            if record_key_id(key).hex().encode() != name[:-4]:
+                return fail(KEY_FILE_MISMATCH, f"{rel} is not named by its key's id")
+            listed.append(key)
+    if manifest_keys is not None and set(manifest_keys) != set(listed):
+        return fail(KEY_FILE_MISMATCH, "keys/ and manifest.json public_keys differ")
+    referenced = {b.blake3 for r in state.records for b in r.blobs}
+    blobs_dir = os.path.join(bundle, "blobs")
+    if os.path.isdir(blobs_dir) and not os.path.islink(blobs_dir):
+        for name, _ in _entries(blobs_dir):
+            if not (_lower_hex(name, 64) and bytes.fromhex(name.decode()) in referenced):
+                return fail(UNKNOWN_FILE, f"blobs/{name.decode('utf-8', 'replace')!r} is not "
+                                          "referenced by any record")
+    return None
+
+
 @dataclass(frozen=True)
 class Verdict:
     failure: Failure | None
     state: ChainState
     checkpoint: Checkpoint | None
+    chain_valid: bool = True
+    later_sizes: tuple[int, ...] = ()
 
     @property
     def valid(self) -> bool:
         return self.failure is None
 
 
-def verify_bundle(bundle: str, trusted_keys: list[TrustedKey]) -> Verdict:
+def verify_bundle(bundle: str, trusted_keys: list[TrustedKey],
+                  later: list[LaterCheckpoint] | None = None,
+                  witnesses: list[tuple[str, bytes]] | None = None) -> Verdict:
     if not trusted_keys:
         raise CannotRun("no trusted key given (--pubkey or --trusted-keys)")
     if not os.path.isdir(bundle):
         raise CannotRun(f"{bundle} is not a directory")
     state = ChainState(trusted=build_trusted_set(trusted_keys))
-    stream = read_file(os.path.join(bundle, "records.bin"))
+    records_path = os.path.join(bundle, "records.bin")
+    try:
+        opened = open_bundle_file(records_path)
+    except NotRegular as e:
+        return Verdict(Failure(NON_REGULAR_FILE, None, None, str(e)), state, None, False)
+    if opened is None:
+        raise CannotRun(f"{records_path} is missing")
+    fd, size = opened
+    try:
+        with os.fdopen(fd, "rb") as f:
+            stream = f.read(size)
+    except OSError as e:
+        raise _io_error(records_path, e) from None
     failure = verify_chain(stream, state, BlobStore(os.path.join(bundle, "blobs")))
     if failure is not None:
-        return Verdict(failure, state, None)
+        return Verdict(failure, state, None, False)
     result = verify_bundle_checkpoint(os.path.join(bundle, "checkpoint.txt"), state)
-    return Verdict(result.failure, state, result.checkpoint)
+    if result.failure is not None:
+        return Verdict(result.failure, state, None)
+    sizes = []
+    for cp in later or []:
+        checked = check_later_checkpoint(cp, state, witnesses or [])
+        if isinstance(checked, Failure):
+            return Verdict(checked, state, result.checkpoint)
+        sizes.append(checked)
+    return Verdict(check_layout(bundle, state), state, result.checkpoint, True, tuple(sizes))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1039,7 +1376,7 @@ def verify_bundle(bundle: str, trusted_keys: list[TrustedKey]) -> Verdict:
 def verdict_json(verdict: Verdict) -> dict:
     """§11. `device_id` and `records_verified` are always given; the head, Merkle root,
     checkpoint size and signing keys only when valid (null and [] otherwise).
-    Spec gap: `device_id` is that of the first record once it passed its checks, else null;
+    `device_id` is set once the whole chain verified (null for a chain failure, §11);
     `signing_keys` lists the public keys (64 hex digits) that signed records."""
     state = verdict.state
     failure = verdict.failure
@@ -1047,12 +1384,13 @@ def verdict_json(verdict: Verdict) -> dict:
     head = state.records[-1] if valid else None
     return {
         "valid": valid,
-        "device_id": state.records[0].device_id if state.records else None,
+        "device_id": state.records[0].device_id if verdict.chain_valid else None,
         "records_verified": len(state.records),
         "head_sequence": head.sequence if head else None,
         "head_hash": head.hash.hex() if head else None,
         "merkle_root": records_root(state.records).hex() if valid else None,
         "checkpoint_size": verdict.checkpoint.size if valid else None,
+        "later_checkpoint_sizes": list(verdict.later_sizes) if valid else [],
         "signing_keys": [k.hex() for k in state.signer_keys().values()] if valid else [],
         "failure": None if valid else {
             "code": failure.code, "index": failure.index, "sequence": failure.sequence,
@@ -1086,6 +1424,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="a trusted, active Ed25519 public key (64 hex digits); repeatable")
     parser.add_argument("--trusted-keys", metavar="FILE",
                         help="trusted-keys file: '<64 hex> [active|revoked]' per line (§9.2)")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="FILE",
+                        help="a later checkpoint or the cloud's receipt (§5.2); repeatable")
+    parser.add_argument("--witness-key", action="append", default=[], metavar="[NAME=]HEX",
+                        help="a witness (cloud) key every --checkpoint must be signed by")
     parser.add_argument("--json", action="store_true",
                         help="print the verdict as one line of JSON (§11)")
     return parser.parse_args(argv)
@@ -1098,7 +1440,9 @@ def main(argv: list[str] | None = None) -> int:
                 for h in args.pubkey]
         if args.trusted_keys:
             keys += parse_trusted_keys_file(args.trusted_keys)
-        verdict = verify_bundle(args.bundle, keys)
+        witnesses = [parse_witness_key(w) for w in args.witness_key]
+        later = [read_later_checkpoint(p) for p in args.checkpoint]
+        verdict = verify_bundle(args.bundle, keys, later, witnesses)
     except CannotRun as e:
         if args.json:
             print(json.dumps({"valid": None, "error": str(e)}))

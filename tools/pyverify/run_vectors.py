@@ -45,6 +45,10 @@ def verifier_command(case_dir: Path, case: dict) -> list[str]:
         command += ["--pubkey", pubkey]
     if case.get("trusted_keys_file"):
         command += ["--trusted-keys", str(case_dir / "trusted-keys.txt")]
+    for name in case.get("checkpoints", []):
+        command += ["--checkpoint", str(case_dir / name)]
+    for witness in case.get("witness_keys", []):
+        command += ["--witness-key", witness]
     return command
 
 
