@@ -432,9 +432,7 @@ impl BlobSource for DirBlobs {
         let (file, len) = match open_regular(&self.dir.join(&name))? {
             Entry::Missing => return Ok(None),
             Entry::NotRegular(kind) => {
-                return Err(self.refuse(format!(
-                    "{BLOBS_DIR}/{name} is {kind}, not a regular file"
-                )))
+                return Err(self.refuse(format!("{BLOBS_DIR}/{name} is {kind}, not a regular file")))
             }
             Entry::File(f, len) => (f, len),
         };
@@ -729,7 +727,10 @@ fn verify_stream(
                     code: "non_regular_file",
                     index: Some(e.index),
                     sequence: e.sequence,
-                    message: format!("record #{}: {why}: a verifier reads only regular files inside the bundle", e.index),
+                    message: format!(
+                        "record #{}: {why}: a verifier reads only regular files inside the bundle",
+                        e.index
+                    ),
                 };
                 return Stop::Invalid(f, n);
             }
@@ -855,18 +856,19 @@ fn check_checkpoint(
     let bytes = match read_capped(&path, MAX_NOTE_FILE) {
         Ok(Capped::Bytes(b)) => b,
         Ok(Capped::NotRegular(kind)) => return Err(non_regular(CHECKPOINT_FILE, kind)),
-        Ok(Capped::TooLarge(n)) => {
-            return Err(fail(
-                "checkpoint_invalid",
-                format!("{CHECKPOINT_FILE}: {n} bytes, more than a signed note may hold ({MAX_NOTE_FILE})"),
-            ))
-        }
-        Ok(Capped::Missing) => {
-            return Err(fail(
-                "checkpoint_missing",
-                format!("{}: missing: without a signed checkpoint, withheld records cannot be ruled out", path.display()),
-            ))
-        }
+        Ok(Capped::TooLarge(n)) => return Err(fail(
+            "checkpoint_invalid",
+            format!(
+                "{CHECKPOINT_FILE}: {n} bytes, more than a signed note may hold ({MAX_NOTE_FILE})"
+            ),
+        )),
+        Ok(Capped::Missing) => return Err(fail(
+            "checkpoint_missing",
+            format!(
+                "{}: missing: without a signed checkpoint, withheld records cannot be ruled out",
+                path.display()
+            ),
+        )),
         Err(e) => {
             return Err(fail(
                 "checkpoint_missing",
@@ -986,7 +988,9 @@ fn list_dir(dir: &Path) -> Result<Vec<(std::ffi::OsString, std::fs::FileType)>, 
 }
 
 fn is_lower_hex(s: &str, len: usize) -> bool {
-    s.len() == len && s.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+    s.len() == len
+        && s.bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
 /// Cross-checks the bundle's unsigned parts against the verified chain (docs/formats.md §6):

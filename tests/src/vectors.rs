@@ -740,7 +740,10 @@ pub fn write_unsigned_part_cases(out: &Path) {
     );
     std::fs::write(
         dir.join("bundle/README.txt"),
-        format!("Verify with: eds-verify THIS_FOLDER --pubkey {}\n", hexkey(KX_SEED)),
+        format!(
+            "Verify with: eds-verify THIS_FOLDER --pubkey {}\n",
+            hexkey(KX_SEED)
+        ),
     )
     .expect("readme");
     let dir = valid_case(
@@ -802,7 +805,11 @@ pub fn write_later_checkpoint_cases(out: &Path) {
     let k2 = SigningKey::from_bytes(&K2_SEED);
     let witness = format!(
         "{CLOUD_NAME}={}",
-        hex::encode(SigningKey::from_bytes(&CLOUD_SEED).verifying_key().as_bytes())
+        hex::encode(
+            SigningKey::from_bytes(&CLOUD_SEED)
+                .verifying_key()
+                .as_bytes()
+        )
     );
     let set_later = |dir: &Path, files: &[(&str, String)], witnesses: Vec<String>| {
         for (name, text) in files {

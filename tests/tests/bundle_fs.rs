@@ -63,18 +63,17 @@ fn verify(bundle: &Path, extra: &[&str]) -> (i32, serde_json::Value) {
         if start.elapsed() > TIMEOUT {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("eds-verify on {} did not finish within {TIMEOUT:?}", bundle.display());
+            panic!(
+                "eds-verify on {} did not finish within {TIMEOUT:?}",
+                bundle.display()
+            );
         }
         std::thread::sleep(Duration::from_millis(20));
     };
     let out = child.wait_with_output().expect("output");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let v = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| {
-        panic!(
-            "{e}: {stdout} / {}",
-            String::from_utf8_lossy(&out.stderr)
-        )
-    });
+    let v = serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("{e}: {stdout} / {}", String::from_utf8_lossy(&out.stderr)));
     (status.code().unwrap_or(-1), v)
 }
 
