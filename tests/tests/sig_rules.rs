@@ -129,3 +129,54 @@ fn small_order_r_is_refused_at_its_record_in_every_batch_split_and_prefix() {
         });
     }
 }
+
+/// `eds ledger verify` applies the same rule to what its sled store holds: a record re-signed
+/// with an identity `R` (both Ed25519 equations hold) is `bad_signature` at its sequence.
+#[test]
+fn eds_ledger_verify_refuses_an_identity_r_record_in_its_store() {
+    use eds_edge::ledger::{Entry, Ledger};
+    use eds_proto::record::{DeviceId, Record};
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("ledger");
+    let key = SigningKey::from_bytes(&K1_SEED);
+    {
+        let l = Ledger::open(&db).unwrap();
+        for i in 0..3u8 {
+            let e = Entry::new(RecordKind::Report, DeviceId::new(DEVICE).unwrap())
+                .with_blob("b.bin", "application/octet-stream", vec![i; 64]);
+            l.append(&key, e).unwrap();
+        }
+    }
+    // Re-sign record 1's body with R = identity, S = k·a, straight in the sled store.
+    let mut tries = 0;
+    let store = loop {
+        match sled::open(&db) {
+            Ok(s) => break s,
+            Err(_) if tries < 600 => {
+                tries += 1;
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            Err(e) => panic!("{e}"),
+        }
+    };
+    let records = store.open_tree("records").unwrap();
+    let stored = records.get(1u64.to_be_bytes()).unwrap().unwrap();
+    let (record, _) = Record::decode(&stored).unwrap();
+    let crafted = sign_record_crafted(&record.body, &K1_SEED, Nonce::SmallOrder(0));
+    records.insert(1u64.to_be_bytes(), crafted.bytes).unwrap();
+    store.flush().unwrap();
+    drop(records);
+    drop(store);
+
+    let pubkey = hex::encode(key.verifying_key().as_bytes());
+    let db_arg = db.display().to_string();
+    let out = eds_tests::run("eds", &["ledger", "verify", "--db", &db_arg, "--pubkey", &pubkey]);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(out.status.code(), Some(1), "{text}");
+    assert!(text.contains("bad_signature"), "{text}");
+    assert!(text.contains("sequence 1"), "{text}");
+}
