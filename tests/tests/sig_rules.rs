@@ -141,7 +141,7 @@ fn eds_ledger_verify_refuses_an_identity_r_record_in_its_store() {
     let key = SigningKey::from_bytes(&K1_SEED);
     {
         let l = Ledger::open(&db).unwrap();
-        for i in 0..3u8 {
+        for i in 0..4u8 {
             let e = Entry::new(RecordKind::Report, DeviceId::new(DEVICE).unwrap())
                 .with_blob("b.bin", "application/octet-stream", vec![i; 64]);
             l.append(&key, e).unwrap();
