@@ -65,9 +65,16 @@ impl Gate {
     /// Verifies a device checkpoint against the stored chain, countersigns and stores it.
     pub async fn countersign(&self, device: &str, signed: &str) -> Result<Receipt, GateError> {
         let origin = device_origin(device);
+        // The size claimed, read before the signatures only to pick the keys in force for it
+        // (formats.md §5: a key retired earlier in the chain cannot vouch for a later tree).
+        let claimed = eds_proto::note::SignedNote::parse(signed)
+            .ok()
+            .and_then(|n| eds_proto::checkpoint::Checkpoint::parse(n.text()).ok())
+            .map(|cp| cp.size());
         let (keys, hashes) = self
             .with_state(device, |v| {
-                (v.signing_keys().to_vec(), v.record_hashes().to_vec())
+                let size = claimed.unwrap_or(v.next_sequence());
+                (v.checkpoint_signers(size), v.record_hashes().to_vec())
             })
             .await?;
         let note_verifiers = |keys: Vec<ed25519_dalek::VerifyingKey>| -> Vec<NoteVerifier> {

@@ -829,17 +829,29 @@ fn verify_stream(
 /// The keys that may sign a checkpoint of the chain: any key that signed the chain, the key in
 /// force at its end (possibly introduced by a final rotation and not used yet), or a trusted
 /// active key.
-fn checkpoint_verifiers(chain: &VerifiedChain, trust: &TrustedKeys) -> Vec<NoteVerifier> {
+/// The verifiers of a checkpoint note (formats.md §5): the keys in force for the tree size it
+/// claims ([`VerifiedChain::checkpoint_signers`]), unless the trusted set revokes them. The size
+/// is read from the note before its signatures are checked, only to pick the keys; a note that
+/// does not parse gets the keys of the whole chain (and fails on its format).
+fn checkpoint_verifiers(
+    chain: &VerifiedChain,
+    trust: &TrustedKeys,
+    note: &str,
+) -> Vec<NoteVerifier> {
     let origin = device_origin(chain.device_id().as_str());
-    let mut keys: Vec<VerifyingKey> = chain.signing_keys().to_vec();
-    keys.push(*chain.active_key());
-    keys.extend(
-        trust
-            .iter()
-            .filter(|(_, (_, s))| *s == KeyStatus::Active)
-            .map(|(_, (k, _))| *k),
-    );
-    keys.into_iter()
+    let size = eds_proto::note::SignedNote::parse(note)
+        .ok()
+        .and_then(|n| eds_proto::checkpoint::Checkpoint::parse(n.text()).ok())
+        .map_or(chain.len(), |cp| cp.size());
+    chain
+        .checkpoint_signers(size)
+        .into_iter()
+        .filter(|k| {
+            !matches!(
+                trust.get(&crate::keys::key_id(k)),
+                Some((_, KeyStatus::Revoked))
+            )
+        })
         .filter_map(|k| NoteVerifier::new(origin.clone(), k).ok())
         .collect()
 }
@@ -856,19 +868,23 @@ fn check_checkpoint(
     let bytes = match read_capped(&path, MAX_NOTE_FILE) {
         Ok(Capped::Bytes(b)) => b,
         Ok(Capped::NotRegular(kind)) => return Err(non_regular(CHECKPOINT_FILE, kind)),
-        Ok(Capped::TooLarge(n)) => return Err(fail(
-            "checkpoint_invalid",
-            format!(
+        Ok(Capped::TooLarge(n)) => {
+            return Err(fail(
+                "checkpoint_invalid",
+                format!(
                 "{CHECKPOINT_FILE}: {n} bytes, more than a signed note may hold ({MAX_NOTE_FILE})"
             ),
-        )),
-        Ok(Capped::Missing) => return Err(fail(
-            "checkpoint_missing",
-            format!(
+            ))
+        }
+        Ok(Capped::Missing) => {
+            return Err(fail(
+                "checkpoint_missing",
+                format!(
                 "{}: missing: without a signed checkpoint, withheld records cannot be ruled out",
                 path.display()
             ),
-        )),
+            ))
+        }
         Err(e) => {
             return Err(fail(
                 "checkpoint_missing",
@@ -886,7 +902,7 @@ fn check_checkpoint(
         ));
     };
     let origin = device_origin(chain.device_id().as_str());
-    let cp = verify_checkpoint(&text, &checkpoint_verifiers(chain, trust)).map_err(|e| {
+    let cp = verify_checkpoint(&text, &checkpoint_verifiers(chain, trust, &text)).map_err(|e| {
         fail(
             "checkpoint_invalid",
             format!("{CHECKPOINT_FILE}: {e} (expected origin {origin:?})"),
@@ -934,7 +950,7 @@ fn check_later_checkpoint(
 ) -> Result<Result<u64, BundleFailure>, BundleError> {
     let src = &later.source;
     let origin = device_origin(chain.device_id().as_str());
-    let cp = verify_checkpoint(&later.note, &checkpoint_verifiers(chain, trust)).map_err(|e| {
+    let cp = verify_checkpoint(&later.note, &checkpoint_verifiers(chain, trust, &later.note)).map_err(|e| {
         BundleError::Invalid(format!(
             "--checkpoint {src}: not a checkpoint of {origin:?} signed by a trusted key or a key of the bundle's chain: {e}"
         ))

@@ -226,6 +226,7 @@ pub struct VerifiedChain {
     last_timestamp_ms: u64,
     keys: Vec<VerifyingKey>,
     active_key: VerifyingKey,
+    schedule: Vec<(u64, VerifyingKey)>,
 }
 
 impl VerifiedChain {
@@ -269,6 +270,33 @@ impl VerifiedChain {
     pub fn active_key(&self) -> &VerifyingKey {
         &self.active_key
     }
+    /// The keys that may sign a checkpoint of `size` records (formats.md §5): see
+    /// [`ChainVerifier::checkpoint_signers`].
+    pub fn checkpoint_signers(&self, size: u64) -> Vec<VerifyingKey> {
+        checkpoint_signers(&self.schedule, size)
+    }
+}
+
+/// The key in force for record `sequence` by the chain's key schedule (entries `(first
+/// sequence, key)`), or the last key for a sequence beyond it.
+fn key_in_force(schedule: &[(u64, VerifyingKey)], sequence: u64) -> Option<VerifyingKey> {
+    schedule
+        .iter()
+        .rev()
+        .find(|(from, _)| *from <= sequence)
+        .map(|(_, k)| *k)
+}
+
+fn checkpoint_signers(schedule: &[(u64, VerifyingKey)], size: u64) -> Vec<VerifyingKey> {
+    let mut keys = Vec::new();
+    for seq in [size.saturating_sub(1), size] {
+        if let Some(k) = key_in_force(schedule, seq) {
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+        }
+    }
+    keys
 }
 
 /// A record that failed a check: its sequence, the failure and, for failures ordered after the
@@ -313,6 +341,8 @@ pub struct ChainVerifier {
     rotated_keys: Vec<VerifyingKey>,
     /// Keys that passed the key rules of [`crate::eddsa`] (vetted once each).
     checked_keys: Vec<CheckedKey>,
+    /// The key schedule: (first sequence, key in force from it), one entry per key.
+    schedule: Vec<(u64, VerifyingKey)>,
     active: Option<KeyId>,
     device: Option<DeviceId>,
     hashes: Vec<Hash>,
@@ -343,6 +373,7 @@ impl ChainVerifier {
             used_keys: Vec::new(),
             rotated_keys: Vec::new(),
             checked_keys: Vec::new(),
+            schedule: Vec::new(),
             active: None,
             device: None,
             hashes: Vec::new(),
@@ -403,6 +434,15 @@ impl ChainVerifier {
             }
         }
         keys
+    }
+
+    /// The keys that may sign a checkpoint of `size` records (formats.md §5): the key in force
+    /// for its last record (`size − 1`) and the key in force after it (they differ when that
+    /// record is a rotation; the ledger signs with the new key). A key retired earlier in the
+    /// chain cannot vouch for a later tree. For a size beyond the records accepted so far, the
+    /// current key.
+    pub fn checkpoint_signers(&self, size: u64) -> Vec<VerifyingKey> {
+        checkpoint_signers(&self.schedule, size)
     }
 
     /// Hash of the last accepted record.
@@ -484,6 +524,7 @@ impl ChainVerifier {
             last_timestamp_ms: self.last_ts,
             keys: self.used_keys,
             active_key,
+            schedule: self.schedule,
         })
     }
 
@@ -660,11 +701,15 @@ impl ChainVerifier {
         if !self.used_keys.contains(&key) {
             self.used_keys.push(key);
         }
+        if self.schedule.is_empty() {
+            self.schedule.push((seq, key));
+        }
         self.active = Some(body.key_id);
         if let Some(new_key) = rotated_in {
             let new_id = key_id(&new_key);
             self.trust.insert(new_key, KeyStatus::Active);
             self.rotated_keys.push(new_key);
+            self.schedule.push((seq + 1, new_key));
             self.retired.push((body.key_id, seq));
             self.active = Some(new_id);
         }

@@ -624,6 +624,21 @@ pub fn write_all(out: &Path) {
         Some(("checkpoint_mismatch", None, None)),
     );
 
+    case(
+        "checkpoint_retired_key",
+        "checkpoint of all 5 records signed by K1, which the rotation at sequence 2 retired (K1 is still trusted by the regulator): a retired key cannot vouch for a later tree",
+        raw(&chain),
+        Some(checkpoint(DEVICE, &chain, 5, &k1)),
+        Some(("checkpoint_invalid", None, None)),
+    );
+    case(
+        "valid_checkpoint_before_rotation",
+        "valid: the checkpoint covers the first 2 records and is signed by K1, the key in force for them",
+        raw(&chain),
+        Some(checkpoint(DEVICE, &chain, 2, &k1)),
+        None,
+    );
+
     // crafted signatures (formats.md §2 "Signature validity")
     for (name, desc, records, cp, code) in sig::cases(&d) {
         case(name, desc, raw(&records), Some(cp), code);

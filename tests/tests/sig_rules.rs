@@ -142,8 +142,11 @@ fn eds_ledger_verify_refuses_an_identity_r_record_in_its_store() {
     {
         let l = Ledger::open(&db).unwrap();
         for i in 0..4u8 {
-            let e = Entry::new(RecordKind::Report, DeviceId::new(DEVICE).unwrap())
-                .with_blob("b.bin", "application/octet-stream", vec![i; 64]);
+            let e = Entry::new(RecordKind::Report, DeviceId::new(DEVICE).unwrap()).with_blob(
+                "b.bin",
+                "application/octet-stream",
+                vec![i; 64],
+            );
             l.append(&key, e).unwrap();
         }
     }
@@ -170,7 +173,10 @@ fn eds_ledger_verify_refuses_an_identity_r_record_in_its_store() {
 
     let pubkey = hex::encode(key.verifying_key().as_bytes());
     let db_arg = db.display().to_string();
-    let out = eds_tests::run("eds", &["ledger", "verify", "--db", &db_arg, "--pubkey", &pubkey]);
+    let out = eds_tests::run(
+        "eds",
+        &["ledger", "verify", "--db", &db_arg, "--pubkey", &pubkey],
+    );
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&out.stdout),

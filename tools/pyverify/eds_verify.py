@@ -1062,17 +1062,37 @@ def checkpoint_key_name(device_id: str) -> str:
     return f"edgesentry/device/{device_id}"
 
 
-def checkpoint_signer_keys(state: ChainState) -> list[bytes]:
-    """§5: the keys that may sign the checkpoint: every key that signed a record, the key in
-    force after the last record (a final rotation's new key) and every trusted active key.
-    Spec gap: a key in force that the trusted set revokes (a final rotation to a revoked
-    key) is left out, since a revocation cannot be undone."""
-    keys = dict(state.signer_keys())
-    current = state.current_key_id
-    if current is not None and not state.is_revoked(current):
-        keys[current] = state.public_key(current)
-    keys.update({k: t.public_key for k, t in state.trusted.items() if not t.revoked})
-    return list(dict.fromkeys(keys.values()))
+def key_in_force(state: ChainState, sequence: int) -> bytes | None:
+    """The key id in force for record `sequence` (the genesis key, then each rotation's new key
+    from the record after the rotation on); the current key beyond the chain."""
+    key_id = None
+    for record in state.records:
+        if record.sequence > sequence:
+            break
+        if key_id is None:
+            key_id = record.key_id
+        if record.kind == KIND_KEY_ROTATION:
+            if record.sequence >= sequence:
+                break
+            key_id = record_key_id(record.payload)
+    else:
+        key_id = state.current_key_id
+    return key_id
+
+
+def checkpoint_signer_keys(state: ChainState, size: int) -> list[bytes]:
+    """§5: the keys that may sign a checkpoint of `size` records: the key in force for record
+    size - 1 and the key in force for record size (they differ when record size - 1 is a
+    rotation), unless the trusted set revokes them."""
+    keys: list[bytes] = []
+    for seq in (max(size - 1, 0), size):
+        key_id = key_in_force(state, seq)
+        if key_id is None or state.is_revoked(key_id):
+            continue
+        key = state.public_key(key_id)
+        if key is not None and key not in keys:
+            keys.append(key)
+    return keys
 
 
 def read_checkpoint_file(path: str) -> bytes | None:
@@ -1112,7 +1132,7 @@ def verify_bundle_checkpoint(path: str, state: ChainState) -> CheckpointResult:
     name = checkpoint_key_name(state.records[0].device_id)
     if checkpoint.origin != name:
         return fail(CHECKPOINT_INVALID, f"origin {checkpoint.origin!r}, expected {name!r}")
-    if not verify_note(note, name, checkpoint_signer_keys(state)):
+    if not verify_note(note, name, checkpoint_signer_keys(state, checkpoint.size)):
         return fail(CHECKPOINT_INVALID, "no valid signature by a chain key or trusted key")
     if checkpoint.size > len(state.records):
         return fail(RECORDS_WITHHELD, f"checkpoint commits to {checkpoint.size} records, "
@@ -1187,7 +1207,7 @@ def check_later_checkpoint(later: LaterCheckpoint, state: ChainState,
     if checkpoint is None:
         raise CannotRun(f"--checkpoint {src}: not a signed checkpoint")
     name = checkpoint_key_name(state.records[0].device_id)
-    if checkpoint.origin != name or not verify_note(note, name, checkpoint_signer_keys(state)):
+    if checkpoint.origin != name or not verify_note(note, name, checkpoint_signer_keys(state, checkpoint.size)):
         raise CannotRun(f"--checkpoint {src}: not a checkpoint of {name!r} signed by a trusted "
                         "key or a key of the bundle's chain")
     if witnesses:
