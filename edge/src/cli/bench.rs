@@ -318,6 +318,9 @@ struct VerifyRates {
     chain: f64,
     raw: f64,
     raw_small: f64,
+    /// A prime-order (torsion) check of every signature's R: what refusing every torsioned R
+    /// would add (formats.md §2 explains why the rule is cofactored instead).
+    torsion_check: f64,
 }
 
 /// (d) and (e), interleaved in rounds over the same stored records.
@@ -333,7 +336,7 @@ fn verify_rates(ledger: &Ledger, trust: &TrustedKeys, key: &VerifyingKey) -> Res
     }
     let refs: Vec<&[u8]> = msgs.iter().map(Vec::as_slice).collect();
     let keys = vec![*key; refs.len()];
-    let mut t = [0.0f64; 3];
+    let mut t = [0.0f64; 4];
     let mut verified = 0;
     for _ in 0..VERIFY_ROUNDS {
         let start = Instant::now();
@@ -351,6 +354,12 @@ fn verify_rates(ledger: &Ledger, trust: &TrustedKeys, key: &VerifyingKey) -> Res
             ed25519_dalek::verify_batch(m, s, k).context("raw verify_batch failed")?;
         }
         t[2] += start.elapsed().as_secs_f64();
+        let start = Instant::now();
+        for s in &sigs {
+            let r = VerifyingKey::from_bytes(s.r_bytes()).context("R is not a point")?;
+            anyhow::ensure!(r.to_edwards().is_torsion_free(), "R with torsion");
+        }
+        t[3] += start.elapsed().as_secs_f64();
     }
     let raw_total = len * VERIFY_ROUNDS as u64;
     Ok(VerifyRates {
@@ -358,6 +367,7 @@ fn verify_rates(ledger: &Ledger, trust: &TrustedKeys, key: &VerifyingKey) -> Res
         chain: rate(verified, t[0]),
         raw: rate(raw_total, t[1]),
         raw_small: rate(raw_total, t[2]),
+        torsion_check: rate(raw_total, t[3]),
     })
 }
 
@@ -400,6 +410,7 @@ fn bench_ledger(
         chain: verify,
         raw,
         raw_small,
+        torsion_check,
     } = verify_rates(&ledger, &trust, &vk)?;
 
     let r_flush = f.append / f.raw;
@@ -434,6 +445,7 @@ fn bench_ledger(
             "raw_batch_verify_per_s": raw,
             "raw_batch_verify_signatures": raw_n,
             "raw_batch_verify_256_per_s": raw_small,
+            "torsion_check_of_r_per_s": torsion_check,
             "ratio_one_flush_to_fsync": r_flush,
             "ratio_one_flush_to_floor": r_floor,
             "ratio_floor_to_fsync": r_floor_raw,
@@ -501,6 +513,10 @@ fn bench_ledger(
             "(e)  raw ed25519 verify_batch, one call    {raw:>10.0} /s   ({raw_n} signatures)"
         );
         println!("     (info) raw verify_batch by {SMALL_BATCH}       {raw_small:>10.0} /s");
+        println!(
+            "     (info) prime-order check of each R      {torsion_check:>10.0} /s   \
+             (the cost of refusing torsioned R instead of the cofactored rule)"
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
