@@ -37,6 +37,19 @@ pub const MAX_FLAG_FRAME_BODY: usize = 1024;
 /// Largest `POST /v1/beacons` body (157 beacons of 26 bytes).
 pub const MAX_BEACONS_BODY: usize = 4096;
 
+/// Longest echo of client input (a device id, a path) in an error message, in characters.
+pub const MAX_ECHO_CHARS: usize = 64;
+/// Longest error message, in characters.
+pub const MAX_MESSAGE_CHARS: usize = 512;
+
+/// `s` cut to `max` characters, with `…` when cut.
+pub fn truncated(s: &str, max: usize) -> String {
+    match s.char_indices().nth(max) {
+        Some((i, _)) => format!("{}…", &s[..i]),
+        None => s.to_owned(),
+    }
+}
+
 /// An error response.
 #[derive(Debug)]
 pub struct AppError(GateError);
@@ -57,8 +70,14 @@ impl IntoResponse for AppError {
                 GateError::Store(_) => "the object store is unavailable; retry later".to_string(),
                 _ => "internal error; see the server log".to_string(),
             }
+        } else if let GateError::UnknownDevice(d) = &e {
+            // The id comes from the path: echoed, but never more than a few dozen characters.
+            format!(
+                "device {:?} is not registered",
+                truncated(d, MAX_ECHO_CHARS)
+            )
         } else {
-            e.to_string()
+            truncated(&e.to_string(), MAX_MESSAGE_CHARS)
         };
         let mut body = serde_json::json!({"error": {"code": e.code(), "message": message}});
         if let Some(i) = e.index() {
@@ -145,7 +164,10 @@ async fn unknown_route(uri: axum::http::Uri) -> Response {
     envelope(
         StatusCode::NOT_FOUND,
         "no_such_route",
-        format!("no route {}; see docs/api.md", uri.path()),
+        format!(
+            "no route {}; see docs/api.md",
+            truncated(uri.path(), MAX_ECHO_CHARS)
+        ),
     )
 }
 
@@ -186,7 +208,8 @@ async fn json_errors(req: axum::extract::Request, next: axum::middleware::Next) 
     let message = if text.is_empty() {
         status.canonical_reason().unwrap_or("error").to_owned()
     } else {
-        text
+        // axum's rejections quote the input they could not parse.
+        truncated(&text, MAX_MESSAGE_CHARS)
     };
     let mut out = envelope(status, code, message);
     for name in [header::ALLOW, header::RETRY_AFTER] {
@@ -442,18 +465,40 @@ async fn healthz(State(s): State<AppState>) -> Response {
 }
 
 async fn readyz(State(s): State<AppState>) -> Response {
-    match s.gate.store().list("records/", None, 1).await {
-        Ok(_) => Json(serde_json::json!({"status": "ready"})).into_response(),
-        Err(e) => {
-            tracing::warn!(error = %e, "store not ready");
-            (
-                StatusCode::SERVICE_UNAVAILABLE,
-                [(header::RETRY_AFTER, "1")],
-                Json(serde_json::json!({"error": {"code": "storage_unavailable", "message": "the object store does not answer"}})),
-            )
-                .into_response()
+    let not_ready = |code: &str, message: String| {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            [(header::RETRY_AFTER, "1")],
+            Json(serde_json::json!({"error": {"code": code, "message": message}})),
+        )
+            .into_response()
+    };
+    if let Err(e) = s.gate.store().list("records/", None, 1).await {
+        tracing::warn!(error = %e, "store not ready");
+        return not_ready(
+            "storage_unavailable",
+            "the object store does not answer".into(),
+        );
+    }
+    if let Some(outbox) = &s.gate.outbox {
+        for sink in outbox.sinks() {
+            let checked = tokio::time::timeout(std::time::Duration::from_secs(3), sink.check())
+                .await
+                .unwrap_or_else(|_| {
+                    Err(crate::flags::SinkError::Timeout(
+                        std::time::Duration::from_secs(3),
+                    ))
+                });
+            if let Err(e) = checked {
+                tracing::warn!(sink = sink.name(), error = %e, "flag sink not ready");
+                return not_ready(
+                    "sink_unavailable",
+                    format!("flag sink {}: {e}", sink.name()),
+                );
+            }
         }
     }
+    Json(serde_json::json!({"status": "ready"})).into_response()
 }
 
 async fn metrics(State(s): State<AppState>) -> Response {

@@ -18,6 +18,7 @@ pub mod api;
 pub mod bench;
 pub mod blobs;
 pub mod config;
+pub mod conn;
 pub mod export;
 pub mod flags;
 pub mod frames;

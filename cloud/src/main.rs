@@ -6,6 +6,15 @@
 //!
 //! Exit status: 0 after a clean shutdown, 2 when it cannot start (bad config, store or key).
 
+/// `println!` that ignores a closed stdout (`eds-cloud bench ingest | head -1`) instead of
+/// panicking.
+macro_rules! println {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 

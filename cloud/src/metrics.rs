@@ -74,6 +74,11 @@ const HELP: &[(&str, &str)] = &[
         "eds_beacons_rejected_total",
         "beacon uploads refused, by error code",
     ),
+    (
+        "eds_tampered_object_versions_total",
+        "object versions or delete markers found over an evidence object's first (locked) \
+         version; the first version is what is read",
+    ),
 ];
 
 impl Metrics {

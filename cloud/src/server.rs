@@ -9,7 +9,7 @@ use ed25519_dalek::SigningKey;
 
 use crate::api::{app, AppState};
 use crate::config::{Config, StoreConfig};
-use crate::flags::{sinks_from_config, Outbox};
+use crate::flags::{check_sinks, sinks_from_config, Outbox};
 use crate::gate::Gate;
 use crate::metrics::Metrics;
 use crate::registry::Registry;
@@ -27,6 +27,14 @@ pub struct Service {
 
 /// Opens the configured store.
 pub async fn open_store(config: &StoreConfig) -> anyhow::Result<Arc<dyn ObjectStore>> {
+    open_store_metered(config, Arc::new(Metrics::default())).await
+}
+
+/// Opens the configured store, counting what it finds (tampered object versions) in `metrics`.
+pub async fn open_store_metered(
+    config: &StoreConfig,
+    metrics: Arc<Metrics>,
+) -> anyhow::Result<Arc<dyn ObjectStore>> {
     Ok(match config {
         StoreConfig::Local { dir } => Arc::new(
             LocalStore::open(dir)
@@ -35,7 +43,8 @@ pub async fn open_store(config: &StoreConfig) -> anyhow::Result<Arc<dyn ObjectSt
         StoreConfig::S3(s3) => Arc::new(
             S3Store::connect(s3)
                 .await
-                .with_context(|| format!("connecting to S3 bucket {}", s3.bucket))?,
+                .with_context(|| format!("connecting to S3 bucket {}", s3.bucket))?
+                .with_metrics(metrics),
         ),
     })
 }
@@ -55,7 +64,8 @@ pub fn load_or_create_key(path: &std::path::Path) -> anyhow::Result<SigningKey> 
 
 /// Builds the service from its configuration.
 pub async fn build(config: &Config) -> anyhow::Result<Service> {
-    let store = open_store(&config.store).await?;
+    let metrics = Arc::new(Metrics::default());
+    let store = open_store_metered(&config.store, metrics.clone()).await?;
     let mut registry =
         Registry::from_devices(&config.devices).context("device registry in the config")?;
     if let Some(key) = &config.registry_object {
@@ -76,8 +86,10 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
         config.cloud_name
     );
     let cloud_key = load_or_create_key(&config.cloud_key)?;
-    let metrics = Arc::new(Metrics::default());
     let sinks = sinks_from_config(&config.flags).await;
+    check_sinks(&sinks)
+        .await
+        .context("flag sink misconfigured (see [flags] in the configuration)")?;
     if sinks.is_empty() {
         tracing::warn!(
             "no flag sink configured: flags are kept in the outbox until a replica with a sink runs"
@@ -127,8 +139,12 @@ pub async fn serve(config: Config) -> anyhow::Result<()> {
         .with_context(|| format!("binding {}", config.listen))?;
     let addr = listener.local_addr()?;
     tracing::info!(%addr, store = service.state.gate.store().backend(), "eds-cloud listening");
-    println!("listening on http://{addr}");
-    axum::serve(listener, app(service.state))
+    {
+        // Not println!: a closed stdout must not stop the service.
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), "listening on http://{addr}");
+    }
+    axum::serve(crate::conn::EnvelopeListener(listener), app(service.state))
         .with_graceful_shutdown(shutdown())
         .await?;
     Ok(())

@@ -7,6 +7,7 @@
 //! answers 409 to racing conditional writes.
 
 mod common;
+mod support;
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -482,5 +483,185 @@ async fn concurrent_puts_of_one_key_create_exactly_once() {
             1,
             "round {round}: a losing writer left a version"
         );
+    }
+}
+
+/// A gate over `store` whose metrics are `metrics` (the store counts tampering there too).
+fn gate_with_metrics(
+    store: S3Store,
+    metrics: Arc<eds_cloud::metrics::Metrics>,
+    d: &support::Device,
+) -> Arc<eds_cloud::gate::Gate> {
+    Arc::new(eds_cloud::gate::Gate::new(
+        Arc::new(store.with_metrics(metrics.clone())),
+        eds_cloud::registry::Registry::from_devices(&[d.registry_entry("active")]).unwrap(),
+        ed25519_dalek::SigningKey::from_bytes(&[0xc1; 32]),
+        "edgesentry/cloud/test".into(),
+        None,
+        metrics,
+    ))
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn forged_versions_over_records_are_ignored_after_a_restart_and_counted() {
+    use eds_proto::record::RecordKind;
+    let (s, cfg) = store("forged").await;
+    let raw = common::raw_s3_client(&cfg).await;
+    let mut d = support::Device::new("dev-forged", 9);
+    for _ in 0..4 {
+        d.append(RecordKind::Sweep, &[], b"sweep");
+    }
+    let gate = gate_with_metrics(s.clone(), Arc::default(), &d);
+    let out = gate.submit(&d.id, &support::batch(&d, 0..4)).await.unwrap();
+    assert_eq!(out.stored, 4);
+    drop(gate);
+
+    // Plain PUTs (no If-None-Match) over records 1 and 2, twice over 2, and a delete marker
+    // over record 3: each key keeps its locked original as its oldest version.
+    for (seq, times) in [(1u64, 1), (2, 2)] {
+        for i in 0..times {
+            raw.put_object()
+                .bucket(&cfg.bucket)
+                .key(format!("records/{}/{seq:020}", d.id))
+                .body(ByteStream::from(format!("forged {i}").into_bytes()))
+                .send()
+                .await
+                .expect("a plain PUT adds a version");
+        }
+    }
+    let k3 = format!("records/{}/{:020}", d.id, 3);
+    raw.delete_object()
+        .bucket(&cfg.bucket)
+        .key(&k3)
+        .send()
+        .await
+        .expect("a DELETE without version id adds a delete marker");
+
+    // "Restart": a new store and gate over the same bucket.
+    let metrics = Arc::new(eds_cloud::metrics::Metrics::default());
+    let s2 = S3Store::connect(&cfg).await.unwrap();
+    let gate = gate_with_metrics(s2, metrics.clone(), &d);
+    let head = gate.head(&d.id).await.expect("the device is still served");
+    let head = head.expect("records are stored");
+    assert_eq!(head.sequence, 3);
+    assert_eq!(head.record_hash, hex::encode(d.records[3].hash));
+    // Two versions over record 2, one over record 1, one delete marker over record 3.
+    assert_eq!(
+        metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC),
+        4
+    );
+    let stream = gate.records_stream(&d.id, 0, None).await.unwrap();
+    assert_eq!(stream, support::batch(&d, 0..4), "the originals are served");
+    // A re-send is still acknowledged as duplicates, not equivocation.
+    let again = gate.submit(&d.id, &support::batch(&d, 0..4)).await.unwrap();
+    assert_eq!((again.stored, again.duplicates), (0, 4));
+    // And the metric is on /metrics.
+    let app = support::router(gate.clone());
+    let resp = tower::ServiceExt::oneshot(
+        app,
+        axum::http::Request::get("/metrics")
+            .body(axum::body::Body::empty())
+            .unwrap(),
+    )
+    .await
+    .unwrap();
+    let text = http_body_util::BodyExt::collect(resp.into_body())
+        .await
+        .unwrap()
+        .to_bytes();
+    let text = String::from_utf8_lossy(&text);
+    assert!(
+        text.contains("eds_tampered_object_versions_total 4"),
+        "{text}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn direct_get_of_a_forged_key_reads_the_original_and_counts_once() {
+    let (s, cfg) = store("forged-get").await;
+    let raw = common::raw_s3_client(&cfg).await;
+    let metrics = Arc::new(eds_cloud::metrics::Metrics::default());
+    let s = s.with_metrics(metrics.clone());
+    let key = "checkpoints/dev-1/00000000000000000005";
+    s.put_if_absent(key, Bytes::from_static(b"original"), ObjectClass::Evidence)
+        .await
+        .unwrap();
+    raw.put_object()
+        .bucket(&cfg.bucket)
+        .key(key)
+        .body(ByteStream::from_static(b"forged"))
+        .send()
+        .await
+        .unwrap();
+    // Not listed first: the current version carries no lock, so the store looks further.
+    for _ in 0..2 {
+        assert_eq!(
+            s.get(key).await.unwrap().unwrap(),
+            Bytes::from_static(b"original")
+        );
+    }
+    assert_eq!(metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC), 1);
+    assert_eq!(s.pinned_keys().len(), 1);
+    // A delete marker over evidence does not make it absent.
+    let key2 = "blobrefs/00ab";
+    s.put_if_absent(key2, Bytes::from_static(b"ref"), ObjectClass::Evidence)
+        .await
+        .unwrap();
+    raw.delete_object()
+        .bucket(&cfg.bucket)
+        .key(key2)
+        .send()
+        .await
+        .unwrap();
+    assert!(s.exists(key2).await.unwrap());
+    assert_eq!(s.get(key2).await.unwrap().unwrap(), Bytes::from_static(b"ref"));
+    assert_eq!(metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC), 2);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn evidence_listing_pages_over_versions_and_keeps_keys_complete() {
+    let (s, cfg) = store("list-versions").await;
+    let raw = common::raw_s3_client(&cfg).await;
+    let s = s.with_list_page(3);
+    let keys: Vec<String> = (0..10)
+        .map(|i| format!("records/dev-p/{i:020}"))
+        .collect();
+    for k in &keys {
+        s.put_if_absent(k, Bytes::from(k.clone()), ObjectClass::Evidence)
+            .await
+            .unwrap();
+    }
+    // Forged versions on keys that fall on page boundaries.
+    for k in [&keys[2], &keys[2], &keys[3], &keys[9]] {
+        raw.put_object()
+            .bucket(&cfg.bucket)
+            .key(k)
+            .body(ByteStream::from_static(b"forged"))
+            .send()
+            .await
+            .unwrap();
+    }
+    assert_eq!(s.list("records/dev-p/", None, 100).await.unwrap(), keys);
+    for limit in 1..=10 {
+        let mut all = Vec::new();
+        let mut after: Option<String> = None;
+        loop {
+            let page = s
+                .list("records/dev-p/", after.as_deref(), limit)
+                .await
+                .unwrap();
+            assert!(page.len() <= limit);
+            let Some(last) = page.last().cloned() else {
+                break;
+            };
+            all.extend(page);
+            after = Some(last);
+        }
+        assert_eq!(all, keys, "limit {limit}");
+    }
+    let pinned: Vec<String> = s.pinned_keys().into_iter().map(|(k, _)| k).collect();
+    assert_eq!(pinned, vec![keys[2].clone(), keys[3].clone(), keys[9].clone()]);
+    for k in &keys {
+        assert_eq!(s.get(k).await.unwrap().unwrap(), Bytes::from(k.clone()));
     }
 }

@@ -10,11 +10,14 @@
 #
 # What the ingest role can do, and what it deliberately cannot:
 #   s3:ListBucket, s3:GetObject              read and list everything in the bucket
+#   s3:ListBucketVersions, s3:GetObjectVersion,
+#   s3:GetObjectRetention                    read evidence by its first (locked) version and
+#                                            notice versions added over it (tampering)
 #   s3:GetBucketObjectLockConfiguration      eds-cloud checks Object Lock is Enabled at start
 #   s3:PutObject                             only with If-None-Match (create-if-absent), and on
 #                                            evidence prefixes only with Object Lock COMPLIANCE
 #   s3:DeleteObject                          only on the state prefixes uploads/ outbox/ delivered/
-#   sqs:SendMessage                          the flag queue
+#   sqs:SendMessage, sqs:GetQueueAttributes  the flag queue (checked to exist and be FIFO)
 # Not granted: s3:PutObjectRetention (no shortening or extending a retention),
 # s3:DeleteObjectVersion, s3:BypassGovernanceRetention, s3:PutBucketObjectLockConfiguration,
 # s3:PutObjectLegalHold, s3:CreateBucket.
@@ -156,6 +159,27 @@ data "aws_iam_policy_document" "bucket" {
       values   = ["false"]
     }
   }
+
+  # For every principal, not only the ingest role: a PUT without If-None-Match would add a new
+  # current version over locked evidence (Object Lock keeps the original, but a plain GET then
+  # reads the forgery). eds-cloud sends If-None-Match: * on every write.
+  statement {
+    sid       = "DenyPutWithoutIfNoneMatch"
+    effect    = "Deny"
+    actions   = ["s3:PutObject"]
+    resources = ["${aws_s3_bucket.evidence.arn}/*"]
+
+    principals {
+      type        = "*"
+      identifiers = ["*"]
+    }
+
+    condition {
+      test     = "Null"
+      variable = "s3:if-none-match"
+      values   = ["true"]
+    }
+  }
 }
 
 resource "aws_s3_bucket_policy" "evidence" {
@@ -212,8 +236,14 @@ data "aws_iam_policy_document" "ingest" {
   }
 
   statement {
+    sid       = "ListVersions"
+    actions   = ["s3:ListBucketVersions"]
+    resources = [aws_s3_bucket.evidence.arn]
+  }
+
+  statement {
     sid       = "ReadObjects"
-    actions   = ["s3:GetObject"]
+    actions   = ["s3:GetObject", "s3:GetObjectVersion", "s3:GetObjectRetention"]
     resources = ["${aws_s3_bucket.evidence.arn}/*"]
   }
 
@@ -264,7 +294,7 @@ data "aws_iam_policy_document" "ingest" {
 
   statement {
     sid       = "SendFlags"
-    actions   = ["sqs:SendMessage"]
+    actions   = ["sqs:SendMessage", "sqs:GetQueueAttributes"]
     resources = [aws_sqs_queue.flags.arn]
   }
 }

@@ -204,6 +204,32 @@ pub trait FlagSink: Send + Sync + std::fmt::Debug {
 
     /// Delivers one event; `Ok` only once the destination has acknowledged it.
     async fn publish(&self, e: &FlagEvent) -> Result<(), SinkError>;
+
+    /// Checks that the destination exists and is usable (at start and on `/readyz`).
+    /// [`SinkError::Rejected`] is a misconfiguration that retrying cannot fix (no such queue,
+    /// not a FIFO queue, access denied): `eds-cloud serve` refuses to start. Any other error
+    /// is an outage: the service starts (flags wait in the outbox) but `/readyz` reports not
+    /// ready with the reason. The default checks nothing.
+    async fn check(&self) -> Result<(), SinkError> {
+        Ok(())
+    }
+}
+
+/// Checks every sink at start: the first misconfigured one ([`SinkError::Rejected`]) is an
+/// error naming it; outages are logged and left to `/readyz`.
+pub async fn check_sinks(sinks: &[Arc<dyn FlagSink>]) -> Result<(), SinkError> {
+    for sink in sinks {
+        match sink.check().await {
+            Ok(()) => {}
+            Err(e @ SinkError::Rejected(_)) => return Err(e),
+            Err(e) => tracing::warn!(
+                sink = sink.name(),
+                error = %e,
+                "flag sink unavailable at start; flags wait in the outbox, /readyz reports not ready"
+            ),
+        }
+    }
+    Ok(())
 }
 
 /// The sinks that `config` enables (MQTT first: it is the live path), ready to hand to

@@ -10,7 +10,7 @@ use aws_sdk_sqs::config::http::HttpResponse;
 use aws_sdk_sqs::config::timeout::TimeoutConfig;
 use aws_sdk_sqs::config::{BehaviorVersion, Region};
 use aws_sdk_sqs::error::{DisplayErrorContext, ProvideErrorMetadata, SdkError};
-use aws_sdk_sqs::types::MessageAttributeValue;
+use aws_sdk_sqs::types::{MessageAttributeValue, QueueAttributeName};
 
 use super::{FlagEvent, FlagSink, SinkError};
 use crate::config::SqsConfig;
@@ -23,6 +23,8 @@ pub const OPERATION_TIMEOUT: Duration = Duration::from_secs(10);
 pub struct SqsSink {
     client: aws_sdk_sqs::Client,
     queue_url: String,
+    /// The endpoint override, when configured (checked for credentials at start).
+    endpoint: Option<String>,
 }
 
 impl SqsSink {
@@ -41,10 +43,12 @@ impl SqsSink {
         if let Some(endpoint) = &config.endpoint {
             builder = builder.endpoint_url(endpoint);
         }
-        SqsSink::from_client(
+        let mut sink = SqsSink::from_client(
             aws_sdk_sqs::Client::from_conf(builder.build()),
             config.queue_url.clone(),
-        )
+        );
+        sink.endpoint = config.endpoint.clone();
+        sink
     }
 
     /// A sink over a client configured by the caller.
@@ -52,6 +56,7 @@ impl SqsSink {
         SqsSink {
             client,
             queue_url: queue_url.into(),
+            endpoint: None,
         }
     }
 
@@ -92,10 +97,74 @@ where
     }
 }
 
+/// Whether an SQS error says that the queue does not exist.
+fn is_no_such_queue<E: ProvideErrorMetadata>(e: &E) -> bool {
+    matches!(
+        e.code(),
+        Some("AWS.SimpleQueueService.NonExistentQueue" | "QueueDoesNotExist" | "NonExistentQueue")
+    )
+}
+
 #[async_trait]
 impl FlagSink for SqsSink {
     fn name(&self) -> &'static str {
         "sqs"
+    }
+
+    /// GetQueueAttributes: the queue must exist and be FIFO (`FifoQueue = true`). Content-based
+    /// deduplication may be on or off: every message carries its own deduplication id (the
+    /// record hash), which takes precedence.
+    async fn check(&self) -> Result<(), SinkError> {
+        let url = &self.queue_url;
+        if let Some(why) = self
+            .endpoint
+            .as_deref()
+            .and_then(crate::store::s3::missing_credentials_here)
+        {
+            return Err(SinkError::Rejected(format!("SQS queue {url}: {why}")));
+        }
+        let out = match self
+            .client
+            .get_queue_attributes()
+            .queue_url(url)
+            .attribute_names(QueueAttributeName::FifoQueue)
+            .send()
+            .await
+        {
+            Ok(out) => out,
+            Err(e) => {
+                let no_queue = e.as_service_error().is_some_and(|s| {
+                    s.is_queue_does_not_exist() || is_no_such_queue(s)
+                }) || is_no_such_queue(&e);
+                if no_queue {
+                    return Err(SinkError::Rejected(format!(
+                        "SQS queue {url} does not exist (create it as a FIFO queue, see \
+                         infra/terraform)"
+                    )));
+                }
+                return Err(match classify(e) {
+                    SinkError::Rejected(t) => {
+                        SinkError::Rejected(format!("SQS queue {url} refused GetQueueAttributes: {t}"))
+                    }
+                    SinkError::Transport(t) => {
+                        SinkError::Transport(format!("SQS queue {url} does not answer: {t}"))
+                    }
+                    other => other,
+                });
+            }
+        };
+        let fifo = out
+            .attributes()
+            .and_then(|a| a.get(&QueueAttributeName::FifoQueue))
+            .map(String::as_str);
+        if fifo != Some("true") {
+            return Err(SinkError::Rejected(format!(
+                "SQS queue {url} is not a FIFO queue (FifoQueue = {}): flags need per-device \
+                 order and deduplication by record hash; use a queue whose name ends in .fifo",
+                fifo.unwrap_or("absent")
+            )));
+        }
+        Ok(())
     }
 
     async fn publish(&self, e: &FlagEvent) -> Result<(), SinkError> {

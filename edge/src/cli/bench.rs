@@ -448,59 +448,59 @@ fn bench_ledger(
                 "verify_ge_0_8_raw": ok_verify,
             },
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!(
+        outln!(
             "eds bench ledger in {}: {records} records (batches of {batch}), \
              {flush_records} single appends per run, {blob_bytes}-byte blob per record, \
              {} bytes of sled log per append",
             parent.display(),
             f.log_bytes
         );
-        println!(
+        outln!(
             "(a)  raw fsync ({raw_bytes} B write + sync_data)   {:>10.0} /s",
             f.raw
         );
-        println!(
+        outln!(
             "(b)  durable appends with a blob, one flush {:>10.0} /s   b/a = {r_flush:.2} \
              (target >= 0.80) {}",
             f.append,
             verdict(ok_flush)
         );
-        println!(
+        outln!(
             "(a2) floor: blob file synced, then record  {:>10.0} /s   b/a2 = {r_floor:.2}, \
              a2/a = {r_floor_raw:.2}",
             f.floor
         );
-        println!(
+        outln!(
             "(a0) raw fsync ({} B write + sync_data)   {:>10.0} /s",
             f.log_bytes, f.raw_record
         );
-        println!(
+        outln!(
             "(b0) durable appends, no blob, one flush   {:>10.0} /s   b0/a0 = {r_no_blob:.2} \
              (target >= 0.80) {}",
             f.append_no_blob,
             verdict(ok_no_blob)
         );
-        println!(
+        outln!(
             "(s)  sled insert + flush + fdatasync       {:>10.0} /s   s/a0 = {r_sled:.2}, \
              b0/s = {r_no_blob_sled:.2}",
             f.sled
         );
-        println!(
+        outln!(
             "(c)  durable appends, batched              {batch_rate:>10.0} /s   \
              (target >= 10000) {}",
             verdict(ok_batch)
         );
-        println!(
+        outln!(
             "(d)  chain verification (ChainVerifier)    {verify:>10.0} /s   d/e = {r_verify:.2} \
              (target >= 0.80) {}",
             verdict(ok_verify)
         );
-        println!(
+        outln!(
             "(e)  raw ed25519 verify_batch, one call    {raw:>10.0} /s   ({raw_n} signatures)"
         );
-        println!("     (info) raw verify_batch by {SMALL_BATCH}       {raw_small:>10.0} /s");
+        outln!("     (info) raw verify_batch by {SMALL_BATCH}       {raw_small:>10.0} /s");
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -477,7 +477,7 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         Ok(o) => o,
         Err(e) => {
             if a.json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::json!({"ok": false, "code": e.code(), "error": e.to_string()})
                 );
@@ -522,18 +522,18 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             "written": outcome.written,
             "ledger_sequence": record,
         });
-        println!("{v}");
+        outln!("{v}");
     } else {
-        println!(
+        outln!(
             "inspected {} elements ({} triangles in the model) with {} scan points ({} on unselected elements, {} clutter) in {:.1} s",
             outcome.elements, outcome.triangles, outcome.scan_points, outcome.outside_selection, outcome.unattributed, outcome.timings.total_s
         );
-        println!(
+        outln!(
             "compliant {:.1} % within {} mm, coverage {:.1} %, max {:.1} mm, mean {:.2} mm, {} anomaly clusters",
             r.compliant_pct, r.threshold_mm, r.coverage_pct, r.max_deviation_mm, r.mean_deviation_mm, r.clusters.len()
         );
         let counts = |v: &str| r.elements.iter().filter(|e| e.verdict == v).count();
-        println!(
+        outln!(
             "verdicts: {} pass, {} fail, {} missing, {} not scanned",
             counts("pass"),
             counts("fail"),
@@ -541,7 +541,7 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             counts("not_scanned")
         );
         for e in r.elements.iter().filter(|e| e.verdict == "missing") {
-            println!(
+            outln!(
                 "  MISSING {} {} {:?}: coverage {:.0} % where the stations would have seen {:.0} %",
                 e.class,
                 e.global_id,
@@ -551,16 +551,16 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             );
         }
         for e in r.elements.iter().filter(|e| e.verdict == "fail") {
-            println!(
+            outln!(
                 "  FAIL {} {} {:?}: p95 {:.1} mm, max {:.1} mm, compliant {:.1} % (tolerance {} mm), coverage {:.0} %",
                 e.class, e.global_id, e.name, e.abs_mm.p95, e.abs_mm.max, e.compliant_pct, e.tolerance_mm, e.coverage_pct
             );
         }
         for p in &outcome.written {
-            println!("wrote {}", p.display());
+            outln!("wrote {}", p.display());
         }
         if let Some(seq) = record {
-            println!("signed into the ledger as sequence {seq}");
+            outln!("signed into the ledger as sequence {seq}");
         }
     }
     Ok(if failed.is_empty() {
@@ -749,7 +749,7 @@ fn simulate(a: SimulateArgs) -> Result<ExitCode> {
         std::fs::write(tp, serde_json::to_vec_pretty(&truth)?)
             .with_context(|| format!("{}", tp.display()))?;
     }
-    println!(
+    outln!(
         "simulated {} points from {} stations over {} elements in {:.1} s; wrote {}",
         s.points.len(),
         stations.len(),

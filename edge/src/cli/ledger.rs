@@ -142,21 +142,21 @@ pub fn run(cmd: LedgerCommand) -> Result<ExitCode> {
             let new = read_any_public_key(&new_key)?;
             let done = ledger.rotate_key(&old, &new, device(&device_id)?)?;
             print_appended(&done);
-            println!("new_key_id {}", hex::encode(keys::key_id(&new)));
+            outln!("new_key_id {}", hex::encode(keys::key_id(&new)));
             Ok(ExitCode::SUCCESS)
         }
         LedgerCommand::Head { db } => {
             let ledger = Ledger::open_existing(&db)?;
             match ledger.head()? {
-                None => println!("empty"),
+                None => outln!("empty"),
                 Some(h) => {
-                    println!("sequence {}", h.sequence);
-                    println!("record_hash {}", hex::encode(h.hash));
-                    println!("timestamp_ms {}", h.timestamp_ms);
+                    outln!("sequence {}", h.sequence);
+                    outln!("record_hash {}", hex::encode(h.hash));
+                    outln!("timestamp_ms {}", h.timestamp_ms);
                     if let Some(d) = ledger.device_id()? {
-                        println!("device_id {d}");
+                        outln!("device_id {d}");
                     }
-                    println!("merkle_root {}", hex::encode(ledger.merkle_root()?));
+                    outln!("merkle_root {}", hex::encode(ledger.merkle_root()?));
                 }
             }
             Ok(ExitCode::SUCCESS)
@@ -169,13 +169,13 @@ pub fn run(cmd: LedgerCommand) -> Result<ExitCode> {
             let (record, _) = Record::decode(&bytes)
                 .with_context(|| format!("{}: record {seq} does not decode", db.display()))?;
             let v = json::record(&record, &record_hash(&bytes));
-            println!("{}", serde_json::to_string_pretty(&v)?);
+            outln!("{}", serde_json::to_string_pretty(&v)?);
             Ok(ExitCode::SUCCESS)
         }
         LedgerCommand::Export { db, out } => {
             let ledger = Ledger::open_existing(&db)?;
             let s = ledger.export(&out)?;
-            println!(
+            outln!(
                 "exported {} records, {} blobs, {} public keys to {}",
                 s.records,
                 s.blobs,
@@ -194,8 +194,8 @@ fn device(id: &str) -> Result<DeviceId> {
 }
 
 fn print_appended(a: &Appended) {
-    println!("sequence {}", a.sequence);
-    println!("record_hash {}", hex::encode(a.hash));
+    outln!("sequence {}", a.sequence);
+    outln!("record_hash {}", hex::encode(a.hash));
 }
 
 /// Media type guessed from a file name's extension.
@@ -283,7 +283,7 @@ fn verify(db: &Path, pubkeys: &[String]) -> Result<ExitCode> {
     let ledger = Ledger::open_existing(db);
     let ledger = match ledger {
         Err(e) if e.is_verification_failure() => {
-            println!("invalid: {}: {e}", e.code());
+            outln!("invalid: {}: {e}", e.code());
             return Ok(ExitCode::from(EXIT_INVALID));
         }
         other => other?,
@@ -294,7 +294,7 @@ fn verify(db: &Path, pubkeys: &[String]) -> Result<ExitCode> {
         match genesis {
             Some(k) => trust.insert(k, KeyStatus::Active),
             None => {
-                println!(
+                outln!(
                     "invalid: empty_chain: ledger {} has no records",
                     db.display()
                 );
@@ -310,7 +310,7 @@ fn verify(db: &Path, pubkeys: &[String]) -> Result<ExitCode> {
     }
     match ledger.verify(&trust) {
         Ok(chain) => {
-            println!(
+            outln!(
                 "valid: {} records, head {} {}",
                 chain.len(),
                 chain.head_sequence(),
@@ -319,7 +319,7 @@ fn verify(db: &Path, pubkeys: &[String]) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Err(e) if e.is_verification_failure() => {
-            println!("invalid: {}: {e}", e.code());
+            outln!("invalid: {}: {e}", e.code());
             Ok(ExitCode::from(EXIT_INVALID))
         }
         Err(e) => Err(e.into()),
@@ -377,8 +377,10 @@ fn stress(a: StressArgs) -> Result<ExitCode> {
             use std::fmt::Write as _;
             let _ = writeln!(text, "acked {} {}", d.sequence, hex::encode(d.hash));
         }
-        out.write_all(text.as_bytes())?;
-        out.flush()?;
+        if !super::out::write_all(&mut out, text.as_bytes()) {
+            // Nobody reads the acknowledgements any more: stop appending.
+            return Ok(ExitCode::SUCCESS);
+        }
         n += done.len() as u64;
     }
 }

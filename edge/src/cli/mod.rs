@@ -1,5 +1,17 @@
 //! Command-line definitions (clap derive) and dispatch.
 
+/// `println!` that cannot panic on a closed stdout ([`out::line`]).
+macro_rules! outln {
+    () => {
+        $crate::cli::out::line(format_args!(""))
+    };
+    ($($arg:tt)*) => {
+        $crate::cli::out::line(format_args!($($arg)*))
+    };
+}
+
+pub(crate) mod out;
+
 mod bench;
 mod inspect;
 mod json;
@@ -72,7 +84,7 @@ fn keygen(out: &std::path::Path) -> Result<ExitCode> {
     let key = eds_shared::keys::generate();
     eds_shared::keys::write_secret_key(out, &key)?;
     let vk = key.verifying_key();
-    println!("public_key {}", hex::encode(vk.as_bytes()));
-    println!("key_id {}", hex::encode(eds_shared::keys::key_id(&vk)));
+    outln!("public_key {}", hex::encode(vk.as_bytes()));
+    outln!("key_id {}", hex::encode(eds_shared::keys::key_id(&vk)));
     Ok(ExitCode::SUCCESS)
 }

@@ -44,12 +44,12 @@ pub fn run(a: PushArgs) -> Result<ExitCode> {
     let ledger = Ledger::open_existing(&a.db)?;
     if ledger.is_empty()? {
         if a.json {
-            println!(
+            outln!(
                 "{}",
                 json!({"ok": true, "ledger_records": 0, "nothing_to_push": true})
             );
         } else {
-            println!("nothing to push: the ledger is empty");
+            outln!("nothing to push: the ledger is empty");
         }
         return Ok(ExitCode::SUCCESS);
     }
@@ -71,7 +71,7 @@ pub fn run(a: PushArgs) -> Result<ExitCode> {
             if a.json {
                 let mut v = serde_json::to_value(&summary)?;
                 v["ok"] = true.into();
-                println!("{v}");
+                outln!("{v}");
             } else {
                 print_totals(&summary);
             }
@@ -89,7 +89,7 @@ fn print_progress(p: &Progress) {
             ledger_records,
         } => {
             let cloud = cloud_records.map_or("no records".to_owned(), |n| format!("{n} records"));
-            println!(
+            outln!(
                 "cloud holds {cloud}; ledger holds {ledger_records}; sending from sequence {start}"
             );
         }
@@ -98,21 +98,21 @@ fn print_progress(p: &Progress) {
             records,
             stored,
             duplicates,
-        } => println!(
+        } => outln!(
             "records {first}..{}: {stored} stored, {duplicates} duplicate",
             first + records
         ),
         Progress::Blob { hash, length, sent } => {
             if *sent == 0 {
-                println!("blob {}: {length} bytes, already stored", hex::encode(hash));
+                outln!("blob {}: {length} bytes, already stored", hex::encode(hash));
             } else {
-                println!(
+                outln!(
                     "blob {}: {length} bytes, sent {sent} bytes",
                     hex::encode(hash)
                 );
             }
         }
-        Progress::Receipt(r) => println!(
+        Progress::Receipt(r) => outln!(
             "receipt: tree size {}, {} bytes, countersigned by {}",
             r.size, r.bytes, r.cloud_name
         ),
@@ -121,7 +121,7 @@ fn print_progress(p: &Progress) {
 }
 
 fn print_totals(s: &PushSummary) {
-    println!(
+    outln!(
         "pushed {}: {} records sent ({} stored, {} duplicate) in {} batches; {} blobs checked, {} uploaded, {} blob bytes sent",
         s.device_id,
         s.records_sent,
@@ -156,7 +156,7 @@ fn fail(e: &PushError, summary: &PushSummary, as_json: bool) -> Result<u8> {
         let mut v = serde_json::to_value(summary)?;
         v["ok"] = false.into();
         v["error"] = err;
-        println!("{v}");
+        outln!("{v}");
     }
     let what = if refusal.is_some() {
         "refused"

@@ -217,10 +217,10 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
             if a.json {
                 let mut v = serde_json::to_value(&report)?;
                 v["ok"] = true.into();
-                println!("{v}");
+                outln!("{v}");
             } else {
                 let (sent, acked, failed) = report.totals();
-                println!(
+                outln!(
                     "sync {}: cloud holds {} of {} records; {} bytes acknowledged, {} sent, {} lost in cut requests; {} retries",
                     if report.complete { "complete" } else { "done for this link" },
                     report.cloud_records,
@@ -231,7 +231,7 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
                     report.failures
                 );
                 if let Some(h) = &report.held {
-                    println!("held: {h}");
+                    outln!("held: {h}");
                 }
             }
             Ok(ExitCode::SUCCESS)
@@ -243,7 +243,7 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
                 EXIT_ERROR
             };
             if a.json {
-                println!(
+                outln!(
                     "{}",
                     json!({"ok": false, "error": {"code": e.code(), "message": e.to_string()}})
                 );
@@ -256,17 +256,17 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
 
 fn print_event(e: &SyncEvent) {
     match e {
-        SyncEvent::Link(r) => println!("link: {}", r.describe()),
+        SyncEvent::Link(r) => outln!("link: {}", r.describe()),
         SyncEvent::Start {
             cloud_records,
             ledger_records,
-        } => println!("cloud holds {cloud_records} records; ledger holds {ledger_records}"),
-        SyncEvent::Progress(p) => println!("{}", p.human()),
+        } => outln!("cloud holds {cloud_records} records; ledger holds {ledger_records}"),
+        SyncEvent::Progress(p) => outln!("{}", p.human()),
         SyncEvent::FlagFrame { sequence, status } => {
-            println!("flag frame of record {sequence}: {status}")
+            outln!("flag frame of record {sequence}: {status}")
         }
         SyncEvent::Retry { what, error } => eprintln!("retrying {what}: {error}"),
-        SyncEvent::Receipt(r) => println!(
+        SyncEvent::Receipt(r) => outln!(
             "receipt: tree size {}, countersigned by {} ({})",
             r.size, r.cloud_name, r.cloud_public_key
         ),
@@ -277,24 +277,24 @@ fn print_event(e: &SyncEvent) {
 fn status(db: &std::path::Path, as_json: bool) -> Result<ExitCode> {
     let state = SyncState::load(db).map_err(anyhow::Error::msg)?;
     if as_json {
-        println!("{}", serde_json::to_string_pretty(&state)?);
+        outln!("{}", serde_json::to_string_pretty(&state)?);
         return Ok(ExitCode::SUCCESS);
     }
     if state.updated_ms == 0 {
-        println!("never synced");
+        outln!("never synced");
         return Ok(ExitCode::SUCCESS);
     }
     let age_s = eds_edge::uplink::status::now_ms().saturating_sub(state.updated_ms) / 1000;
-    println!(
+    outln!(
         "device {} → {} (last update {age_s} s ago, link {})",
         state.device_id, state.url, state.link
     );
-    println!(
+    outln!(
         "records: ledger {}, cloud {}, receipt covers {}",
         state.ledger_records, state.cloud_records, state.receipt_size
     );
     for (name, c) in &state.classes {
-        println!(
+        outln!(
             "  {name:<15} {:>12} bytes acknowledged, {:>12} pending in {} item(s){}",
             c.acked_bytes,
             c.pending_bytes,
@@ -308,13 +308,13 @@ fn status(db: &std::path::Path, as_json: bool) -> Result<ExitCode> {
     }
     for (day, links) in state.bytes_by_day.iter().rev().take(1) {
         for (link, n) in links {
-            println!("sent today ({day}) over {link}: {n} bytes");
+            outln!("sent today ({day}) over {link}: {n} bytes");
         }
     }
     if let Some(e) = &state.last_error {
-        println!("last error: {e}");
+        outln!("last error: {e}");
     }
-    println!(
+    outln!(
         "{}",
         if state.complete {
             "complete"
@@ -329,16 +329,16 @@ fn list_profiles(path: Option<PathBuf>, as_json: bool) -> Result<ExitCode> {
     let profiles = load_profiles(path.as_ref())?;
     if as_json {
         let all: Vec<_> = profiles.iter().collect();
-        println!("{}", serde_json::to_string_pretty(&all)?);
+        outln!("{}", serde_json::to_string_pretty(&all)?);
         return Ok(ExitCode::SUCCESS);
     }
-    println!(
+    outln!(
         "{:<18} {:>12} {:>6} {:>8} {:>9} {:>9} {:>12} {:>8}  classes",
         "profile", "rate bps", "eff", "lat ms", "chunk", "max msg", "budget/day", "$/MB"
     );
     for p in profiles.iter() {
         let classes: Vec<_> = p.classes.iter().map(|c| c.as_str()).collect();
-        println!(
+        outln!(
             "{:<18} {:>12} {:>6.2} {:>8} {:>9} {:>9} {:>12} {:>8.2}  {}",
             p.name,
             p.rate_bps,
@@ -429,6 +429,6 @@ pub fn run_mission(cmd: MissionCommand) -> Result<ExitCode> {
         ..MissionSpec::default()
     };
     let summary = mission::record(&db, &key, &device, &spec)?;
-    println!("{}", serde_json::to_string(&summary)?);
+    outln!("{}", serde_json::to_string(&summary)?);
     Ok(ExitCode::SUCCESS)
 }

@@ -28,6 +28,19 @@ pub enum LedgerError {
         /// Underlying error.
         source: sled::Error,
     },
+    /// Another process holds the ledger open (sled's exclusive file lock): two `eds` commands
+    /// cannot use one ledger at the same time.
+    #[error(
+        "ledger {} is in use by another process ({}); wait for it to finish or stop it",
+        path.display(),
+        holder.map_or_else(|| "another eds process".to_owned(), |p| format!("pid {p}"))
+    )]
+    InUse {
+        /// Ledger directory.
+        path: PathBuf,
+        /// The process that holds it, when known (from the pid file the holder wrote).
+        holder: Option<u32>,
+    },
     /// There is no ledger at the path (only for [`Ledger::open_existing`](super::Ledger::open_existing)).
     #[error("no ledger at {}", path.display())]
     NotFound {
@@ -165,6 +178,7 @@ impl LedgerError {
         match self {
             Self::Io { .. } => "io",
             Self::Storage { .. } => "storage",
+            Self::InUse { .. } => "ledger_in_use",
             Self::NotFound { .. } => "not_found",
             Self::Corrupt { .. } => "corrupt_store",
             Self::BadMeta { .. } => "bad_meta",

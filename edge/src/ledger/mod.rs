@@ -150,6 +150,30 @@ pub struct Ledger {
 /// be releasing it: sled frees its file from deferred, epoch-based garbage collection).
 const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
 
+/// File beside sled's files holding the pid of the process that has the ledger open, so that
+/// a second process can say who holds the lock. Informational only: the lock is sled's.
+pub const PID_FILE: &str = "eds.pid";
+
+/// Whether a sled open failed on the file lock another process holds.
+fn is_lock_error(e: &sled::Error) -> bool {
+    matches!(e, sled::Error::Io(io) if io.to_string().contains("could not acquire lock"))
+}
+
+/// The live process named by the ledger's pid file, if any.
+fn lock_holder(path: &Path) -> Option<u32> {
+    let pid: u32 = std::fs::read_to_string(path.join(PID_FILE))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()?;
+    // On Linux a live process has /proc/<pid>; elsewhere the file is taken at its word.
+    let proc = Path::new("/proc");
+    if proc.is_dir() && !proc.join(pid.to_string()).exists() {
+        return None;
+    }
+    Some(pid)
+}
+
 fn open_db(path: &Path) -> sled::Result<sled::Db> {
     let start = std::time::Instant::now();
     loop {
@@ -169,7 +193,8 @@ fn open_db(path: &Path) -> sled::Result<sled::Db> {
 
 impl Ledger {
     /// Opens the ledger in `dir`, creating it if missing, and checks its tail. Another process
-    /// holding the ledger open makes this fail (after waiting a few seconds for the lock).
+    /// holding the ledger open makes this fail with [`LedgerError::InUse`] (after waiting a few
+    /// seconds for the lock), naming its pid when its pid file ([`PID_FILE`]) says it.
     pub fn open(dir: impl AsRef<Path>) -> Result<Self, LedgerError> {
         let path = dir.as_ref().to_path_buf();
         std::fs::create_dir_all(&path).map_err(|source| LedgerError::Io {
@@ -180,7 +205,18 @@ impl Ledger {
             path: path.clone(),
             source,
         };
-        let db = open_db(&path).map_err(storage)?;
+        let db = open_db(&path).map_err(|e| {
+            if is_lock_error(&e) {
+                LedgerError::InUse {
+                    holder: lock_holder(&path),
+                    path: path.clone(),
+                }
+            } else {
+                storage(e)
+            }
+        })?;
+        // Best effort: only for the message a second process prints.
+        let _ = std::fs::write(path.join(PID_FILE), format!("{}\n", std::process::id()));
         let records = db.open_tree("records").map_err(storage)?;
         let meta = db.open_tree("meta").map_err(storage)?;
         let receipts = db.open_tree("receipts").map_err(storage)?;

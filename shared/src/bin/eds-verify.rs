@@ -16,6 +16,15 @@ use clap::Parser;
 use eds_shared::bundle::verify_bundle;
 use eds_shared::keys::{parse_public_key, KeyStatus, TrustedKeys};
 
+/// `println!` that ignores a closed stdout (`eds-verify bundle | head -1`) instead of
+/// panicking: the exit status stays the verdict.
+macro_rules! println {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 /// Verify an EdgeSentry evidence bundle offline.
 #[derive(Debug, Parser)]
 #[command(name = "eds-verify", version)]
