@@ -16,7 +16,10 @@ use tower::ServiceExt;
 fn app() -> (axum::Router, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
     let d = Device::new("robot-7", 7);
-    (router(local_gate(dir.path(), &[d.registry_entry("active")])), dir)
+    (
+        router(local_gate(dir.path(), &[d.registry_entry("active")])),
+        dir,
+    )
 }
 
 /// Serves `app` on a loopback port the way `eds-cloud serve` does.
@@ -36,7 +39,11 @@ fn raw_get(addr: std::net::SocketAddr, path: &str) -> (u16, String, String) {
     let mut s = std::net::TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(std::time::Duration::from_secs(10)))
         .unwrap();
-    write!(s, "GET {path} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n").unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n"
+    )
+    .unwrap();
     let mut out = Vec::new();
     let _ = s.read_to_end(&mut out);
     let text = String::from_utf8_lossy(&out).into_owned();
@@ -50,7 +57,11 @@ fn check_envelope(body: &str, code: &str) -> serde_json::Value {
         serde_json::from_str(body).unwrap_or_else(|e| panic!("not JSON ({e}): {body:?}"));
     assert_eq!(v["error"]["code"], code, "{v}");
     let m = v["error"]["message"].as_str().unwrap();
-    assert!(m.chars().count() < 200, "message too long: {} chars", m.len());
+    assert!(
+        m.chars().count() < 200,
+        "message too long: {} chars",
+        m.len()
+    );
     v
 }
 

@@ -292,14 +292,25 @@ async fn raw_overwrite_adds_a_version_and_the_locked_original_survives() {
     assert_ne!(forged, original);
 
     // What moto does here (the same as AWS documents for Object Lock): the PUT succeeds and
-    // adds a second version that becomes the current one, so a plain GET (and so
-    // `S3Store::get`) returns the forged bytes; the original version is neither replaced nor
-    // removed and is still readable by its version id, still under COMPLIANCE. The store never
-    // sends such a PUT (every write has If-None-Match: *), and a forged version is detectable
-    // because the original is the oldest version of the key.
+    // adds a second version that becomes the current one, so a plain GET returns the forged
+    // bytes; the original version is neither replaced nor removed and is still readable by its
+    // version id, still under COMPLIANCE. The store never sends such a PUT (every write has
+    // If-None-Match: *) and reads evidence by its oldest version: `S3Store::get` returns the
+    // original.
+    let plain = raw
+        .get_object()
+        .bucket(&cfg.bucket)
+        .key(key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        plain.body.collect().await.unwrap().into_bytes(),
+        Bytes::from_static(b"forged")
+    );
     assert_eq!(
         s.get(key).await.unwrap().unwrap(),
-        Bytes::from_static(b"forged")
+        Bytes::from_static(b"original")
     );
     let vs = versions(&raw, &cfg.bucket, key).await;
     assert_eq!(vs.len(), 2);
@@ -600,7 +611,10 @@ async fn direct_get_of_a_forged_key_reads_the_original_and_counts_once() {
             Bytes::from_static(b"original")
         );
     }
-    assert_eq!(metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC), 1);
+    assert_eq!(
+        metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC),
+        1
+    );
     assert_eq!(s.pinned_keys().len(), 1);
     // A delete marker over evidence does not make it absent.
     let key2 = "blobrefs/00ab";
@@ -614,8 +628,14 @@ async fn direct_get_of_a_forged_key_reads_the_original_and_counts_once() {
         .await
         .unwrap();
     assert!(s.exists(key2).await.unwrap());
-    assert_eq!(s.get(key2).await.unwrap().unwrap(), Bytes::from_static(b"ref"));
-    assert_eq!(metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC), 2);
+    assert_eq!(
+        s.get(key2).await.unwrap().unwrap(),
+        Bytes::from_static(b"ref")
+    );
+    assert_eq!(
+        metrics.get(eds_cloud::store::s3::TAMPERED_VERSIONS_METRIC),
+        2
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -623,9 +643,7 @@ async fn evidence_listing_pages_over_versions_and_keeps_keys_complete() {
     let (s, cfg) = store("list-versions").await;
     let raw = common::raw_s3_client(&cfg).await;
     let s = s.with_list_page(3);
-    let keys: Vec<String> = (0..10)
-        .map(|i| format!("records/dev-p/{i:020}"))
-        .collect();
+    let keys: Vec<String> = (0..10).map(|i| format!("records/dev-p/{i:020}")).collect();
     for k in &keys {
         s.put_if_absent(k, Bytes::from(k.clone()), ObjectClass::Evidence)
             .await
@@ -660,7 +678,10 @@ async fn evidence_listing_pages_over_versions_and_keeps_keys_complete() {
         assert_eq!(all, keys, "limit {limit}");
     }
     let pinned: Vec<String> = s.pinned_keys().into_iter().map(|(k, _)| k).collect();
-    assert_eq!(pinned, vec![keys[2].clone(), keys[3].clone(), keys[9].clone()]);
+    assert_eq!(
+        pinned,
+        vec![keys[2].clone(), keys[3].clone(), keys[9].clone()]
+    );
     for k in &keys {
         assert_eq!(s.get(k).await.unwrap().unwrap(), Bytes::from(k.clone()));
     }

@@ -66,19 +66,29 @@ async fn sqs_check_accepts_fifo_and_rejects_missing_and_standard_queues() {
     let moto = common::services().moto_url.clone();
     let client = sqs_client(&moto);
     let fifo = create_queue(&client, true).await;
-    sink(&moto, &fifo).await.check().await.expect("a FIFO queue");
+    sink(&moto, &fifo)
+        .await
+        .check()
+        .await
+        .expect("a FIFO queue");
 
     let standard = create_queue(&client, false).await;
     let err = sink(&moto, &standard).await.check().await.unwrap_err();
     assert!(matches!(err, SinkError::Rejected(_)), "{err:?}");
     let text = err.to_string();
-    assert!(text.contains(&standard) && text.contains("not a FIFO queue"), "{text}");
+    assert!(
+        text.contains(&standard) && text.contains("not a FIFO queue"),
+        "{text}"
+    );
 
     let missing = format!("{moto}/123456789012/{}.fifo", common::unique_name("nope"));
     let err = sink(&moto, &missing).await.check().await.unwrap_err();
     assert!(matches!(err, SinkError::Rejected(_)), "{err:?}");
     let text = err.to_string();
-    assert!(text.contains(&missing) && text.contains("does not exist"), "{text}");
+    assert!(
+        text.contains(&missing) && text.contains("does not exist"),
+        "{text}"
+    );
 
     // Nothing listens there: an outage, not a misconfiguration.
     let dead = "http://127.0.0.1:9";

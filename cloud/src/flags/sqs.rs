@@ -133,9 +133,10 @@ impl FlagSink for SqsSink {
         {
             Ok(out) => out,
             Err(e) => {
-                let no_queue = e.as_service_error().is_some_and(|s| {
-                    s.is_queue_does_not_exist() || is_no_such_queue(s)
-                }) || is_no_such_queue(&e);
+                let no_queue = e
+                    .as_service_error()
+                    .is_some_and(|s| s.is_queue_does_not_exist() || is_no_such_queue(s))
+                    || is_no_such_queue(&e);
                 if no_queue {
                     return Err(SinkError::Rejected(format!(
                         "SQS queue {url} does not exist (create it as a FIFO queue, see \
@@ -143,9 +144,9 @@ impl FlagSink for SqsSink {
                     )));
                 }
                 return Err(match classify(e) {
-                    SinkError::Rejected(t) => {
-                        SinkError::Rejected(format!("SQS queue {url} refused GetQueueAttributes: {t}"))
-                    }
+                    SinkError::Rejected(t) => SinkError::Rejected(format!(
+                        "SQS queue {url} refused GetQueueAttributes: {t}"
+                    )),
                     SinkError::Transport(t) => {
                         SinkError::Transport(format!("SQS queue {url} does not answer: {t}"))
                     }

@@ -140,9 +140,8 @@ pub fn missing_credentials(
     ]
     .iter()
     .any(|k| set(k));
-    let files = home.is_some_and(|h| {
-        h.join(".aws/credentials").is_file() || h.join(".aws/config").is_file()
-    });
+    let files = home
+        .is_some_and(|h| h.join(".aws/credentials").is_file() || h.join(".aws/config").is_file());
     if static_keys || other_source || files {
         return None;
     }
@@ -450,8 +449,13 @@ impl S3Store {
                         &e,
                     )
                 })?;
+            // Keys up to `start_after` are not asked for (moto, unlike S3, lists the key-marker
+            // key itself when no version-id marker is given).
+            let wanted = |k: &str| start_after.is_none_or(|a| k > a);
             for v in resp.versions() {
-                let Some(k) = v.key() else { continue };
+                let Some(k) = v.key().filter(|k| wanted(k)) else {
+                    continue;
+                };
                 let e = seen.entry(k.to_owned()).or_default();
                 e.entries += 1;
                 // Newest first: the last one seen is the oldest.
@@ -460,7 +464,9 @@ impl S3Store {
                 }
             }
             for d in resp.delete_markers() {
-                let Some(k) = d.key() else { continue };
+                let Some(k) = d.key().filter(|k| wanted(k)) else {
+                    continue;
+                };
                 seen.entry(k.to_owned()).or_default().entries += 1;
             }
             if resp.is_truncated() != Some(true) {
@@ -722,7 +728,10 @@ mod tests {
         assert!(missing_credentials("http://e", none, Some(home.path())).is_some());
         std::fs::create_dir(home.path().join(".aws")).unwrap();
         std::fs::write(home.path().join(".aws/credentials"), "[default]\n").unwrap();
-        assert_eq!(missing_credentials("http://e", none, Some(home.path())), None);
+        assert_eq!(
+            missing_credentials("http://e", none, Some(home.path())),
+            None
+        );
     }
 
     #[test]

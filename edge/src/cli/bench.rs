@@ -474,7 +474,8 @@ fn bench_ledger(
         );
         outln!(
             "(a0) raw fsync ({} B write + sync_data)   {:>10.0} /s",
-            f.log_bytes, f.raw_record
+            f.log_bytes,
+            f.raw_record
         );
         outln!(
             "(b0) durable appends, no blob, one flush   {:>10.0} /s   b0/a0 = {r_no_blob:.2} \
@@ -497,9 +498,7 @@ fn bench_ledger(
              (target >= 0.80) {}",
             verdict(ok_verify)
         );
-        outln!(
-            "(e)  raw ed25519 verify_batch, one call    {raw:>10.0} /s   ({raw_n} signatures)"
-        );
+        outln!("(e)  raw ed25519 verify_batch, one call    {raw:>10.0} /s   ({raw_n} signatures)");
         outln!("     (info) raw verify_batch by {SMALL_BATCH}       {raw_small:>10.0} /s");
     }
     Ok(ExitCode::SUCCESS)

@@ -114,7 +114,9 @@ fn print_progress(p: &Progress) {
         }
         Progress::Receipt(r) => outln!(
             "receipt: tree size {}, {} bytes, countersigned by {}",
-            r.size, r.bytes, r.cloud_name
+            r.size,
+            r.bytes,
+            r.cloud_name
         ),
         _ => {}
     }

@@ -268,7 +268,9 @@ fn print_event(e: &SyncEvent) {
         SyncEvent::Retry { what, error } => eprintln!("retrying {what}: {error}"),
         SyncEvent::Receipt(r) => outln!(
             "receipt: tree size {}, countersigned by {} ({})",
-            r.size, r.cloud_name, r.cloud_public_key
+            r.size,
+            r.cloud_name,
+            r.cloud_public_key
         ),
         _ => {}
     }
@@ -287,11 +289,15 @@ fn status(db: &std::path::Path, as_json: bool) -> Result<ExitCode> {
     let age_s = eds_edge::uplink::status::now_ms().saturating_sub(state.updated_ms) / 1000;
     outln!(
         "device {} → {} (last update {age_s} s ago, link {})",
-        state.device_id, state.url, state.link
+        state.device_id,
+        state.url,
+        state.link
     );
     outln!(
         "records: ledger {}, cloud {}, receipt covers {}",
-        state.ledger_records, state.cloud_records, state.receipt_size
+        state.ledger_records,
+        state.cloud_records,
+        state.receipt_size
     );
     for (name, c) in &state.classes {
         outln!(
@@ -334,7 +340,14 @@ fn list_profiles(path: Option<PathBuf>, as_json: bool) -> Result<ExitCode> {
     }
     outln!(
         "{:<18} {:>12} {:>6} {:>8} {:>9} {:>9} {:>12} {:>8}  classes",
-        "profile", "rate bps", "eff", "lat ms", "chunk", "max msg", "budget/day", "$/MB"
+        "profile",
+        "rate bps",
+        "eff",
+        "lat ms",
+        "chunk",
+        "max msg",
+        "budget/day",
+        "$/MB"
     );
     for p in profiles.iter() {
         let classes: Vec<_> = p.classes.iter().map(|c| c.as_str()).collect();
