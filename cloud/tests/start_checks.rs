@@ -186,9 +186,7 @@ fn serve_without_credentials(store_and_flags: &str) -> (std::time::Duration, Opt
 #[test]
 fn an_endpoint_without_credentials_fails_at_once_and_says_why() {
     let s3 = "[store]\nkind = \"s3\"\nbucket = \"eds-nocreds\"\nendpoint = \"http://127.0.0.1:5055\"\nregion = \"us-east-1\"\nforce_path_style = true\ncreate_bucket = true\n";
-    let sqs = concat!(
-        "[store]\nkind = \"local\"\ndir = \"{DIR}/store\"\n\n[flags.sqs]\nqueue_url = \"http://127.0.0.1:5055/123456789012/q.fifo\"\nendpoint = \"http://127.0.0.1:5055\"\nregion = \"us-east-1\"\n"
-    );
+    let sqs = "[store]\nkind = \"local\"\ndir = \"{DIR}/store\"\n\n[flags.sqs]\nqueue_url = \"http://127.0.0.1:5055/123456789012/q.fifo\"\nendpoint = \"http://127.0.0.1:5055\"\nregion = \"us-east-1\"\n";
     for cfg in [s3, sqs] {
         let (took, code, stderr) = serve_without_credentials(cfg);
         assert_eq!(code, Some(2), "{stderr}");

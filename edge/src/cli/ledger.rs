@@ -1,7 +1,6 @@
 //! `eds ledger ...`: append, rotate-key, head, show, export, verify and the hidden stress loop.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
