@@ -21,6 +21,15 @@ use eds_shared::note_sig::NoteVerifier;
 /// Key name of a `--witness-key` given without one (the cloud's default `cloud_name`).
 const DEFAULT_WITNESS_NAME: &str = "edgesentry/cloud";
 
+/// `println!` that ignores a closed stdout (`eds-verify bundle | head -1`) instead of
+/// panicking: the exit status stays the verdict.
+macro_rules! println {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 /// Verify an EdgeSentry evidence bundle offline.
 #[derive(Debug, Parser)]
 #[command(name = "eds-verify", version)]
