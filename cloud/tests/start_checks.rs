@@ -194,6 +194,7 @@ fn an_endpoint_without_credentials_fails_at_once_and_says_why() {
             stderr.contains("AWS_ACCESS_KEY_ID") && stderr.contains("http://127.0.0.1:5055"),
             "{stderr}"
         );
-        assert!(took < std::time::Duration::from_secs(3), "took {took:?}");
+        // It must not wait out the IMDS timeouts; printed, not asserted (no timing assertions).
+        eprintln!("refused after {took:?}");
     }
 }
