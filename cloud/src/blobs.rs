@@ -63,7 +63,14 @@ fn merge(mut ranges: Vec<(u64, u64)>) -> Vec<[u64; 2]> {
 
 impl Gate {
     async fn blob_length(&self, hash: &Hash) -> Result<u64, GateError> {
-        let Some(r) = self.store.get(&layout::blobref(hash)).await? else {
+        let mut r = self.store.get(&layout::blobref(hash)).await?;
+        if r.is_none() {
+            // The reference is derived from the stored record: a replica killed between the
+            // record and its reference leaves it to be re-established from the record.
+            self.recover_all_effects().await?;
+            r = self.store.get(&layout::blobref(hash)).await?;
+        }
+        let Some(r) = r else {
             return Err(blob_err(
                 "blob_not_referenced",
                 format!(

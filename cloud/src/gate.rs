@@ -11,6 +11,15 @@
 //!
 //! A batch is verified completely on a copy of the state before the first write; a rejected
 //! batch writes nothing (except the evidence of an equivocation).
+//!
+//! A record's side effects (its blob references, a flag's outbox entry) are derived from the
+//! stored record alone and re-established idempotently: after every batch the gate writes the
+//! marker `effects/{device}/{next}` ("the side effects of every record below `next` are
+//! done"), and whenever it loads a device or catches it up with records another replica
+//! stored, it re-runs the side effects of the records at and after the newest marker (the tail
+//! a killed replica may have left without them) before it answers. That tail is at most the
+//! batches in flight when a replica died, so the cost of a restart does not grow with the
+//! chain.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -247,7 +256,15 @@ pub struct Gate {
     /// Beacon device tag → the registered devices that have it (computed once, at start).
     pub(crate) device_tags: HashMap<eds_proto::frames::DeviceTag, Vec<String>>,
     devices: std::sync::Mutex<HashMap<String, DeviceSlot>>,
+    /// Per device, the newest side-effect marker this replica wrote or read (`next`).
+    effects_done: std::sync::Mutex<HashMap<String, u64>>,
+    /// Single flight (and spacing) of [`Gate::recover_all_effects`]: when it last finished.
+    recover_all: Mutex<Option<std::time::Instant>>,
 }
+
+/// Shortest spacing of two runs of [`Gate::recover_all_effects`] (it is reachable without
+/// authentication, through a blob call for an unreferenced hash).
+const RECOVER_ALL_SPACING: std::time::Duration = std::time::Duration::from_secs(2);
 
 impl Gate {
     /// A gate over `store`.
@@ -271,6 +288,8 @@ impl Gate {
             metrics,
             max_blob_bytes: u64::MAX,
             devices: std::sync::Mutex::new(HashMap::new()),
+            effects_done: std::sync::Mutex::new(HashMap::new()),
+            recover_all: Mutex::new(None),
         }
     }
 
@@ -308,6 +327,7 @@ impl Gate {
             .ok_or_else(|| GateError::UnknownDevice(device.to_owned()))?;
         let mut v = ChainVerifier::new(trust).without_blob_checks();
         self.catch_up(device, &mut v).await?;
+        self.recover_effects(device).await?;
         for k in self.registry.revoked(device) {
             v.revoke_key(&k);
         }
@@ -380,7 +400,11 @@ impl Gate {
         match state.take() {
             None => *state = Some(self.load(device).await?),
             Some(mut v) => {
-                self.catch_up(device, &mut v).await?;
+                if self.catch_up(device, &mut v).await? > 0 {
+                    // Records another replica stored: it may have died before their side
+                    // effects.
+                    self.recover_effects(device).await?;
+                }
                 *state = Some(v);
             }
         }
@@ -573,7 +597,11 @@ impl Gate {
                     }
                 }
             }
-            self.side_effects(device, record, hash).await?;
+            if let Err(e) = self.side_effects(device, record, hash).await {
+                // The record may be stored without them: reload (and so recover) next time.
+                *state = None;
+                return Err(e);
+            }
             if status == "stored" {
                 stored += 1;
             } else {
@@ -586,6 +614,12 @@ impl Gate {
             });
         }
         let head = head_of(&next);
+        // Every record below `next` has its side effects: those of this batch were just done,
+        // those before it when the state was loaded or caught up (or by an earlier batch).
+        if let Err(e) = self.advance_effects(device, next.next_sequence()).await {
+            // Only the marker is missing: the next load re-checks a longer tail.
+            tracing::warn!(%device, error = %e, "could not write the side-effect marker");
+        }
         if state.is_some() {
             *state = Some(next);
         }
@@ -629,6 +663,122 @@ impl Gate {
                     .await?;
             }
         }
+        Ok(())
+    }
+
+    /// Writes the marker "side effects done below `next`" unless this replica knows one at least
+    /// as far, then deletes the marker it knew before (older ones left by a race are deleted by
+    /// the next [`Gate::recover_effects`]).
+    async fn advance_effects(&self, device: &str, next: u64) -> Result<(), GateError> {
+        let known = self
+            .effects_done
+            .lock()
+            .expect("effects map lock")
+            .get(device)
+            .copied();
+        if known.is_some_and(|k| k >= next) || next == 0 {
+            return Ok(());
+        }
+        self.store
+            .put_if_absent(
+                &layout::effects(device, next),
+                Bytes::new(),
+                ObjectClass::State,
+            )
+            .await?;
+        self.effects_done
+            .lock()
+            .expect("effects map lock")
+            .insert(device.to_owned(), next);
+        if let Some(k) = known {
+            self.store.delete_state(&layout::effects(device, k)).await?;
+        }
+        Ok(())
+    }
+
+    /// Re-establishes the side effects of the device's stored records at and after its newest
+    /// side-effect marker (all of them when there is none), then moves the marker to the end.
+    /// Returns how many records were re-checked. Idempotent; safe while another replica writes.
+    pub(crate) async fn recover_effects(&self, device: &str) -> Result<u64, GateError> {
+        let prefix = layout::effects_prefix(device);
+        let mut markers: Vec<u64> = Vec::new();
+        let mut after: Option<String> = None;
+        loop {
+            let keys = self.store.list(&prefix, after.as_deref(), 1000).await?;
+            let Some(last) = keys.last().cloned() else {
+                break;
+            };
+            markers.extend(keys.iter().filter_map(|k| layout::record_seq(k)));
+            after = Some(last);
+        }
+        markers.sort_unstable();
+        let done = markers.last().copied().unwrap_or(0);
+        let records = layout::records_prefix(device);
+        let mut after = done.checked_sub(1).map(|last| layout::record(device, last));
+        let mut next = done;
+        let mut checked = 0;
+        loop {
+            let keys = self.store.list(&records, after.as_deref(), 1000).await?;
+            let Some(last) = keys.last().cloned() else {
+                break;
+            };
+            for key in &keys {
+                let Some(seq) = layout::record_seq(key) else {
+                    continue;
+                };
+                let bytes =
+                    self.store.get(key).await?.ok_or_else(|| {
+                        StoreError::Backend(format!("{key} listed but not readable"))
+                    })?;
+                let (record, _) = Record::decode(&bytes).map_err(|e| {
+                    StoreError::Backend(format!("stored record {key} does not decode: {e}"))
+                })?;
+                self.side_effects(device, &record, &record_hash(&bytes))
+                    .await?;
+                next = next.max(seq + 1);
+                checked += 1;
+            }
+            after = Some(last);
+        }
+        if checked > 0 {
+            self.metrics
+                .add("eds_side_effects_rechecked_records_total", checked);
+            tracing::info!(%device, from = done, to = next, "side effects re-established");
+        }
+        {
+            let mut map = self.effects_done.lock().expect("effects map lock");
+            let e = map.entry(device.to_owned()).or_insert(done);
+            *e = (*e).max(done);
+        }
+        self.advance_effects(device, next).await?;
+        let newest = self
+            .effects_done
+            .lock()
+            .expect("effects map lock")
+            .get(device)
+            .copied()
+            .unwrap_or(next);
+        for m in markers.into_iter().filter(|m| *m < newest) {
+            self.store.delete_state(&layout::effects(device, m)).await?;
+        }
+        Ok(checked)
+    }
+
+    /// [`Gate::recover_effects`] for every registered device: what a blob call for a hash no
+    /// stored reference names runs before it answers `blob_not_referenced` (the reference may
+    /// be derivable from a record stored by a replica that died before writing it). One run at
+    /// a time, at most one every [`RECOVER_ALL_SPACING`]; callers that waited on a run share it.
+    pub(crate) async fn recover_all_effects(&self) -> Result<(), GateError> {
+        let asked = std::time::Instant::now();
+        let mut last = self.recover_all.lock().await;
+        if last.is_some_and(|t| t >= asked || t.elapsed() < RECOVER_ALL_SPACING) {
+            return Ok(());
+        }
+        let devices: Vec<String> = self.registry.devices().map(str::to_owned).collect();
+        for d in devices {
+            self.recover_effects(&d).await?;
+        }
+        *last = Some(std::time::Instant::now());
         Ok(())
     }
 

@@ -11,6 +11,8 @@
 //! delivered/{sink}/{record_hash}               state     marker: the flag reached that sink
 //! flagframes/{device}/{seq:020}/{record_hash}  evidence  a verified flag frame (VDES), as received
 //! beacons/{device}/{seq:020}                   state     an AIS beacon (26 bytes, unauthenticated)
+//! effects/{device}/{next:020}                  state     marker: side effects of records 0..next are done
+//! leases/{record_hash}/{generation:020}        state     JSON {owner, expires_ms}: a replica publishes that outbox entry
 //! ```
 //!
 //! Sequence numbers and sizes are zero-padded to 20 digits so that lexicographic order is
@@ -85,6 +87,27 @@ pub fn delivered(sink: &str, record_hash: &[u8; 32]) -> String {
     format!("delivered/{sink}/{}", hex::encode(record_hash))
 }
 
+/// Key of the marker "the side effects (blob references, outbox entry) of every record below
+/// `next` are done".
+pub fn effects(device: &str, next: u64) -> String {
+    format!("effects/{device}/{next:020}")
+}
+
+/// Prefix of a device's side-effect markers.
+pub fn effects_prefix(device: &str) -> String {
+    format!("effects/{device}/")
+}
+
+/// Key of generation `generation` of the publishing lease of an outbox entry.
+pub fn lease(record_hash: &[u8; 32], generation: u64) -> String {
+    format!("leases/{}/{generation:020}", hex::encode(record_hash))
+}
+
+/// Prefix of the leases of an outbox entry.
+pub fn lease_prefix(record_hash: &[u8; 32]) -> String {
+    format!("leases/{}/", hex::encode(record_hash))
+}
+
 /// Key of a verified flag frame kept as evidence.
 pub fn flag_frame(device: &str, seq: u64, record_hash: &[u8; 32]) -> String {
     format!("flagframes/{device}/{seq:020}/{}", hex::encode(record_hash))
@@ -119,5 +142,15 @@ mod tests {
         assert_eq!(record_seq(&b), Some(7));
         assert!(!crate::store::is_evidence_key(&b));
         assert!(crate::store::is_evidence_key(&flag_frame("d", 1, &[0; 32])));
+        let e = effects("d", 12);
+        crate::store::validate_key(&e).unwrap();
+        assert!(e.starts_with(&effects_prefix("d")));
+        assert_eq!(record_seq(&e), Some(12));
+        assert!(!crate::store::is_evidence_key(&e));
+        let l = lease(&[0xab; 32], 3);
+        crate::store::validate_key(&l).unwrap();
+        assert!(l.starts_with(&lease_prefix(&[0xab; 32])));
+        assert_eq!(record_seq(&l), Some(3));
+        assert!(!crate::store::is_evidence_key(&l));
     }
 }

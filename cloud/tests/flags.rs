@@ -19,7 +19,7 @@ use eds_cloud::config::{MqttConfig, SqsConfig};
 use eds_cloud::flags::{FlagEvent, FlagSink, MqttSink, Outbox, SinkError, SqsSink};
 use eds_cloud::layout;
 use eds_cloud::store::local::LocalStore;
-use eds_cloud::store::ObjectStore;
+use eds_cloud::store::{ObjectClass, ObjectStore};
 use eds_proto::{DeviceId, Record, RecordBody, RecordKind};
 use serde_json::{json, Value};
 
@@ -875,13 +875,68 @@ async fn replicas_sharing_a_store_lose_nothing() {
             *seen.entry(h).or_default() += 1;
         }
     }
+    // Each entry's lease lets one replica publish it: exactly once, none lost.
     for e in &events {
-        assert!(
-            seen.get(&e.record_hash).copied().unwrap_or(0) >= 1,
-            "lost {}",
+        assert_eq!(
+            seen.get(&e.record_hash).copied().unwrap_or(0),
+            1,
+            "{} lost or published twice",
             e.record_hash
         );
     }
+    assert!(store
+        .list("leases/", None, 100)
+        .await
+        .unwrap()
+        .is_empty());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_valid_lease_of_another_replica_is_respected_and_an_expired_one_taken_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = open_store(dir.path());
+    let sink = TestSink::new("live", true);
+    let outbox = Outbox::new(store.clone(), vec![sink.clone() as Arc<dyn FlagSink>]);
+    let e = flag_event("dev-l", 0);
+    let hash = e.record_hash_bytes().unwrap();
+    outbox.enqueue(&e).await.unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64;
+    let lease = |owner: &str, expires_ms: u64| {
+        bytes::Bytes::from(
+            serde_json::json!({"owner": owner, "expires_ms": expires_ms}).to_string(),
+        )
+    };
+    // Another (live) replica holds it: not published.
+    store
+        .put_if_absent(
+            &layout::lease(&hash, 0),
+            lease("other", now + 60_000),
+            ObjectClass::State,
+        )
+        .await
+        .unwrap();
+    let s = outbox.run_once().await.unwrap();
+    assert_eq!((s.published, s.leased_elsewhere, s.pending), (0, 1, 1), "{s:?}");
+    // Its holder died: once the lease expired, the next generation is taken and published.
+    store
+        .put_if_absent(
+            &layout::lease(&hash, 1),
+            lease("dead", now.saturating_sub(1)),
+            ObjectClass::State,
+        )
+        .await
+        .unwrap();
+    let s = outbox.run_once().await.unwrap();
+    assert_eq!((s.published, s.completed, s.pending), (1, 1, 0), "{s:?}");
+    assert_eq!(sink.took(), vec![e.record_hash.clone()]);
+    assert!(store
+        .list(&layout::lease_prefix(&hash), None, 10)
+        .await
+        .unwrap()
+        .is_empty());
 }
 
 #[test]

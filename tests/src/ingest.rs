@@ -144,6 +144,59 @@ for page in s3.get_paginator("list_objects_v2").paginate(Bucket=sys.argv[2], Pre
     out.lines().map(str::to_owned).collect()
 }
 
+/// Creates a FIFO queue on moto's SQS (no content-based deduplication); returns its URL.
+pub fn create_fifo_queue(tag: &str) -> String {
+    let out = python(
+        r#"
+import sys, boto3
+sqs = boto3.client("sqs", endpoint_url=sys.argv[1], region_name="us-east-1")
+r = sqs.create_queue(QueueName=sys.argv[2],
+                     Attributes={"FifoQueue": "true", "ContentBasedDeduplication": "false"})
+print(r["QueueUrl"])
+"#,
+        &[
+            &services().moto_url,
+            &format!("{}.fifo", unique_name(tag)),
+        ],
+    );
+    out.trim().to_owned()
+}
+
+/// Receives (and deletes) a queue's messages until `want` distinct `record_hash` attributes
+/// arrived or `secs` passed; returns every message's `record_hash` attribute (with repeats).
+pub fn sqs_drain(queue_url: &str, want: usize, secs: u64) -> Vec<String> {
+    let out = python(
+        r#"
+import sys, json, time, boto3
+sqs = boto3.client("sqs", endpoint_url=sys.argv[1], region_name="us-east-1")
+url, want, deadline, got = sys.argv[2], int(sys.argv[3]), time.time() + float(sys.argv[4]), []
+while time.time() < deadline and len(set(got)) < want:
+    r = sqs.receive_message(QueueUrl=url, MaxNumberOfMessages=10, WaitTimeSeconds=1,
+                            MessageAttributeNames=["All"])
+    for m in r.get("Messages", []):
+        got.append(m.get("MessageAttributes", {}).get("record_hash", {}).get("StringValue"))
+        sqs.delete_message(QueueUrl=url, ReceiptHandle=m["ReceiptHandle"])
+print(json.dumps(got))
+"#,
+        &[
+            &services().moto_url,
+            queue_url,
+            &want.to_string(),
+            &secs.to_string(),
+        ],
+    );
+    serde_json::from_str(out.trim()).expect("the receive script prints JSON")
+}
+
+/// The `[flags]` TOML of a cloud publishing to the shared Mosquitto and to `queue_url`.
+pub fn flags_config(queue_url: &str, client_id: &str) -> String {
+    let s = services();
+    format!(
+        "[flags]\nretry_interval_secs = 1\n\n[flags.mqtt]\nhost = {:?}\nport = {}\nclient_id = {client_id:?}\n\n[flags.sqs]\nqueue_url = {queue_url:?}\nendpoint = {:?}\nregion = \"us-east-1\"\n",
+        s.mqtt_host, s.mqtt_port, s.moto_url
+    )
+}
+
 // ---- eds-cloud processes ---------------------------------------------------------------------
 
 /// TOML `[store]` of a local WORM directory.
@@ -581,6 +634,26 @@ impl Subscriber {
             child,
             lines,
             prefix,
+        }
+    }
+
+    /// The next message's JSON payload, `None` when none arrives within `timeout`.
+    pub fn next_message(&self, timeout: Duration) -> Option<Value> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            match self
+                .lines
+                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            {
+                Ok((_, l)) if l.starts_with(&self.prefix) && l.contains(' ') => {
+                    let (_, payload) = l.split_once(' ').expect("-v prints 'topic payload'");
+                    return Some(serde_json::from_str(payload).unwrap_or_else(|e| {
+                        panic!("the payload is not JSON ({e}): {payload}")
+                    }));
+                }
+                Ok(_) => {}
+                Err(_) => return None,
+            }
         }
     }
 

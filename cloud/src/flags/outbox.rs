@@ -10,9 +10,17 @@
 //! announced first: both use the record hash) is not published again to a sink that has it.
 //! While an entry is still pending, enqueuing the same record hash keeps the first event.
 //!
-//! Several ingest replicas may run their publishers over the same store: an entry may then be
-//! published twice (as after a crash between a sink's ack and its marker), never lost. Every
-//! copy carries `record_hash`; SQS FIFO deduplicates by it.
+//! Several ingest replicas may run their publishers over the same store. A replica publishes an
+//! entry only while it holds the entry's lease: `leases/{record_hash}/{generation:020}`, a
+//! state object `{"owner", "expires_ms"}` written create-if-absent, so of two replicas trying
+//! the same generation exactly one wins. The holder reads the entry and the markers, publishes,
+//! writes the markers and deletes its lease (whether or not every sink took the event); a lease
+//! left by a killed replica is taken over once expired, by creating the next generation (again
+//! create-if-absent, so one taker wins) and deleting the older ones. Hence one replica
+//! publishes each entry, and a copy is sent twice only after a crash between a sink's ack and
+//! its marker, or when a holder outlives its lease (a pass stuck for longer than the lease
+//! period, [`DEFAULT_LEASE`]; replicas' clocks are assumed to agree to well within it). Every
+//! copy carries `record_hash`: consumers deduplicate by it, and SQS FIFO does.
 
 use std::collections::HashSet;
 use std::fmt::Write as _;
@@ -32,6 +40,21 @@ use crate::store::{ObjectClass, ObjectStore, PutOutcome, StoreError};
 const PAGE: usize = 500;
 /// Shortest pause between passes of [`Outbox::spawn`], whatever interval it is given.
 const MIN_INTERVAL: Duration = Duration::from_millis(10);
+/// How long a publishing lease is valid (see the module notes).
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(30);
+
+/// The body of a lease object.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Lease {
+    owner: String,
+    expires_ms: u64,
+}
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
 
 /// Counters of one sink.
 #[derive(Debug)]
@@ -157,6 +180,8 @@ pub struct DeliveryStats {
     pub pending: usize,
     /// Store failures and unreadable entries met (the entries stay).
     pub store_errors: usize,
+    /// Entries skipped because another replica holds their lease (counted as pending).
+    pub leased_elsewhere: usize,
     /// The last sink or store error of the pass, for logs.
     pub last_error: Option<String>,
 }
@@ -168,6 +193,9 @@ pub struct Outbox {
     wake: Notify,
     pass: tokio::sync::Mutex<()>,
     metrics: OutboxMetrics,
+    /// This publisher's lease owner id (random, per process).
+    owner: String,
+    lease: Duration,
 }
 
 impl std::fmt::Debug for Outbox {
@@ -212,6 +240,62 @@ impl Outbox {
             wake: Notify::new(),
             pass: tokio::sync::Mutex::new(()),
             metrics: OutboxMetrics::new(&names),
+            owner: owner_id(),
+            lease: DEFAULT_LEASE,
+        }
+    }
+
+    /// Sets the lease period (default [`DEFAULT_LEASE`]).
+    pub fn with_lease(mut self, lease: Duration) -> Outbox {
+        self.lease = lease;
+        self
+    }
+
+    /// Takes the publishing lease of the entry `hash`: `Ok(Some(key))` when this publisher holds
+    /// it now, `Ok(None)` when another holds a valid one.
+    async fn acquire(&self, hash: &[u8; 32]) -> Result<Option<String>, StoreError> {
+        let mut generations: Vec<u64> = self
+            .store
+            .list(&layout::lease_prefix(hash), None, PAGE)
+            .await?
+            .iter()
+            .filter_map(|k| layout::record_seq(k))
+            .collect();
+        generations.sort_unstable();
+        let generation = match generations.last() {
+            None => 0,
+            Some(&g) => {
+                let key = layout::lease(hash, g);
+                match self.store.get(&key).await? {
+                    None => g + 1, // released just now
+                    Some(body) => match serde_json::from_slice::<Lease>(&body) {
+                        Ok(l) if l.expires_ms > now_ms() && l.owner == self.owner => {
+                            return Ok(Some(key))
+                        }
+                        Ok(l) if l.expires_ms > now_ms() => return Ok(None),
+                        _ => g + 1, // expired (its holder died) or unreadable
+                    },
+                }
+            }
+        };
+        let key = layout::lease(hash, generation);
+        let body = Lease {
+            owner: self.owner.clone(),
+            expires_ms: now_ms().saturating_add(self.lease.as_millis() as u64),
+        };
+        let body = serde_json::to_vec(&body).expect("a lease serializes");
+        match self
+            .store
+            .put_if_absent(&key, Bytes::from(body), ObjectClass::State)
+            .await?
+        {
+            PutOutcome::Created => {
+                for g in generations {
+                    self.store.delete_state(&layout::lease(hash, g)).await?;
+                }
+                Ok(Some(key))
+            }
+            PutOutcome::Exists => Ok(None),
         }
     }
 
@@ -314,6 +398,35 @@ impl Outbox {
             self.store_error(stats, format!("{key}: not an outbox key"));
             return false;
         };
+        let lease = match self.acquire(&hash).await {
+            Ok(Some(lease)) => lease,
+            Ok(None) => {
+                // Another replica is publishing it.
+                stats.leased_elsewhere += 1;
+                return false;
+            }
+            Err(e) => {
+                self.store_error(stats, format!("lease of {key}: {e}"));
+                return false;
+            }
+        };
+        let done = self.deliver_leased(key, &hash, stats, down).await;
+        if let Err(e) = self.store.delete_state(&lease).await {
+            // It expires.
+            self.store_error(stats, format!("{lease}: {e}"));
+        }
+        done
+    }
+
+    /// [`Outbox::deliver`] once the lease is held.
+    async fn deliver_leased(
+        &self,
+        key: &str,
+        hash: &[u8; 32],
+        stats: &mut DeliveryStats,
+        down: &mut HashSet<&'static str>,
+    ) -> bool {
+        let hash = *hash;
         let body = match self.store.get(key).await {
             Ok(Some(b)) => b,
             Ok(None) => return true,
@@ -416,6 +529,18 @@ impl Outbox {
             }
         })
     }
+}
+
+fn owner_id() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |t| t.as_nanos()),
+    );
+    h.write_u32(std::process::id());
+    format!("{:016x}-{}", h.finish(), std::process::id())
 }
 
 /// `d` shortened by a random fraction of at most `fraction` (0..=1).

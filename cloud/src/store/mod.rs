@@ -110,10 +110,17 @@ pub fn validate_key(key: &str) -> Result<(), StoreError> {
 }
 
 /// Whether `key` is evidence: everything except the state prefixes `uploads/`, `outbox/`,
-/// `delivered/` and `beacons/` (unauthenticated by design) of [`crate::layout`]. Evidence keys
-/// can never be deleted.
+/// `delivered/`, `beacons/` (unauthenticated by design), `effects/` and `leases/` of
+/// [`crate::layout`]. Evidence keys can never be deleted.
 pub fn is_evidence_key(key: &str) -> bool {
-    !["uploads/", "outbox/", "delivered/", "beacons/"]
+    ![
+        "uploads/",
+        "outbox/",
+        "delivered/",
+        "beacons/",
+        "effects/",
+        "leases/",
+    ]
         .iter()
         .any(|p| key.starts_with(p))
 }
