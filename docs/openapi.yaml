@@ -619,14 +619,65 @@ paths:
           description: |
             `invalid_hash` (the path is not 64 hex digits), `chunk_out_of_range` (the chunk
             does not lie inside the blob, or is empty for a non-empty blob) or
-            `blob_hash_mismatch` (the completed upload does not hash to `hash`; every chunk
-            is discarded and the upload starts over).
+            `blob_hash_mismatch` (the chunk is the whole blob and does not hash to `hash`; it
+            is not kept). A chunk completing the coverage of chunks that do not hash right
+            is answered 200 with `complete: false`: nothing is discarded.
           content:
             application/json:
               schema:
                 allOf:
                   - $ref: '#/components/schemas/Error'
                   - $ref: '#/components/schemas/ChunkCodes'
+        '503':
+          $ref: '#/components/responses/StorageUnavailable'
+
+  /v1/blobs/{hash}/join:
+    parameters:
+      - $ref: '#/components/parameters/BlobHash'
+    post:
+      tags: [blobs]
+      operationId: joinBlobChunks
+      summary: Join exactly the chunks named into the blob
+      description: |
+        The chunks, in offset order, each starting at or before the end of the ones before it
+        and reaching past it, must cover the blob. Their bytes are joined and checked against
+        the BLAKE3 in the path; on success the blob is stored and every chunk of the upload
+        deleted. A wrong list discards nothing. Body limit 1 MiB.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [chunks]
+              properties:
+                chunks:
+                  type: array
+                  items:
+                    $ref: '#/components/schemas/ChunkInfo'
+      responses:
+        '200':
+          description: The blob is complete.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BlobStatus'
+        '400':
+          $ref: '#/components/responses/RequestRejected'
+        '409':
+          $ref: '#/components/responses/BlobNotReferenced'
+        '413':
+          $ref: '#/components/responses/RequestRejected'
+        '422':
+          description: |
+            `malformed`, `invalid_hash`, `chunk_out_of_range`, `chunks_incomplete`,
+            `no_such_chunk` or `blob_hash_mismatch` (nothing was discarded).
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - $ref: '#/components/schemas/Error'
+                  - $ref: '#/components/schemas/JoinCodes'
         '503':
           $ref: '#/components/responses/StorageUnavailable'
 
@@ -1009,6 +1060,14 @@ components:
           properties:
             code:
               enum: [invalid_hash, chunk_out_of_range, blob_hash_mismatch]
+    JoinCodes:
+      type: object
+      properties:
+        error:
+          type: object
+          properties:
+            code:
+              enum: [malformed, invalid_hash, chunk_out_of_range, chunks_incomplete, no_such_chunk, blob_hash_mismatch]
     NoSuchBlobCode:
       type: object
       properties:
@@ -1195,9 +1254,25 @@ components:
         root:
           $ref: '#/components/schemas/Hex32'
 
+    ChunkInfo:
+      type: object
+      required: [offset, length, blake3]
+      properties:
+        offset:
+          type: integer
+          minimum: 0
+        length:
+          type: integer
+          minimum: 0
+        blake3:
+          description: BLAKE3 of the chunk's bytes (null for a chunk stored by an earlier version).
+          nullable: true
+          allOf:
+            - $ref: '#/components/schemas/Hex32'
+
     BlobStatus:
       type: object
-      required: [hash, length, complete, received, missing_bytes]
+      required: [hash, length, complete, received, missing_bytes, chunks]
       additionalProperties: false
       properties:
         hash:
@@ -1222,6 +1297,13 @@ components:
         missing_bytes:
           type: integer
           minimum: 0
+        chunks:
+          type: array
+          description: |
+            Every stored chunk, from anyone (uploads are unauthenticated): a client counts only
+            those whose `blake3` matches its own bytes of that range. Empty when complete.
+          items:
+            $ref: '#/components/schemas/ChunkInfo'
 
     FrameOutcome:
       type: object

@@ -111,6 +111,10 @@ pub fn app(state: AppState) -> Router {
             "/v1/blobs/{hash}/chunks/{offset}",
             put(put_chunk).layer(DefaultBodyLimit::max(l.max_chunk_bytes)),
         )
+        .route(
+            "/v1/blobs/{hash}/join",
+            post(join_blob).layer(DefaultBodyLimit::max(MAX_JOIN_BODY)),
+        )
         .route("/v1/blobs/{hash}/content", get(blob_content))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -424,6 +428,24 @@ async fn receive_chunk(
         }
     }
     g.put_chunk(hash, offset, Bytes::from(buf)).await
+}
+
+/// Largest body of a join request (a list of chunks).
+const MAX_JOIN_BODY: usize = 1 << 20;
+
+async fn join_blob(
+    State(s): State<AppState>,
+    Path(hash): Path<String>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    let hash = parse_hash(&hash)?;
+    let req: crate::blobs::JoinRequest =
+        serde_json::from_slice(&body).map_err(|e| GateError::Blob {
+            code: "malformed",
+            message: format!("the join request is not {{\"chunks\": [...]}}: {e}"),
+        })?;
+    let status = detached(&s, move |g| async move { g.join_chunks(&hash, &req).await }).await?;
+    Ok(Json(status).into_response())
 }
 
 async fn blob_content(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {

@@ -1,12 +1,22 @@
 //! Resumable blob uploads. A blob is accepted only when a stored, verified record references its
-//! BLAKE3 (`blobrefs/{hash}`, written with the record), and only with exactly the length and
-//! hash that record states.
+//! BLAKE3 (`blobrefs/{hash}`, written with the record and re-established from it), and only
+//! with exactly the length and hash that record states.
 //!
-//! The client asks `GET /v1/blobs/{hash}` what the server has (the received byte ranges) and
-//! sends the rest as chunks `PUT /v1/blobs/{hash}/chunks/{offset}`. Each chunk is kept as a
-//! state object until the ranges cover the whole blob; then the chunks are joined, the BLAKE3
-//! is checked, the blob is written as evidence and the chunks are deleted. A chunk that was
-//! acknowledged is never needed again, so a cut link costs at most the chunk in flight.
+//! The client asks `GET /v1/blobs/{hash}` what the server has (the received byte ranges, and
+//! every stored chunk with its own BLAKE3) and sends the rest as chunks
+//! `PUT /v1/blobs/{hash}/chunks/{offset}`. Chunk uploads are unauthenticated, so a chunk is
+//! stored under its range *and its content hash*: a second, different chunk for a range never
+//! replaces or blocks the first, and nothing a stranger sends can discard a device's chunks.
+//! Only the whole blob can be checked (BLAKE3 of the joined bytes against `{hash}`):
+//!
+//! - when the chunks cover the blob, the server joins them at once, in key order (the normal
+//!   case: one uploader); a join that does not hash right discards nothing;
+//! - after such a failure the client, which knows its content, recognises its own chunks in the
+//!   status by their hashes, sends only what none of them covers and asks
+//!   `POST /v1/blobs/{hash}/join` with the list of its chunks; the server joins exactly those.
+//!
+//! On completion the blob is written as evidence and every chunk of the upload is deleted. A
+//! stranger's chunks therefore cost the device no resent byte, only a join request.
 
 use bytes::Bytes;
 use eds_proto::record::Hash;
@@ -29,7 +39,32 @@ pub struct BlobStatus {
     pub received: Vec<[u64; 2]>,
     /// Bytes still missing.
     pub missing_bytes: u64,
+    /// Every stored chunk (empty when complete), in key order. Chunks come from anyone: a
+    /// client trusts only those whose hash matches its own bytes of that range.
+    pub chunks: Vec<ChunkInfo>,
 }
+
+/// One stored chunk of an upload.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct ChunkInfo {
+    /// Offset in the blob.
+    pub offset: u64,
+    /// Length.
+    pub length: u64,
+    /// BLAKE3 of the chunk's bytes, hex (`null` for a chunk stored by an earlier version).
+    pub blake3: Option<String>,
+}
+
+/// Body of `POST /v1/blobs/{hash}/join`: the chunks to join, in order; each must start at or
+/// before the end of the previous ones and reach past it, and together they cover the blob.
+#[derive(Debug, Clone, Deserialize)]
+pub struct JoinRequest {
+    /// The chunks.
+    pub chunks: Vec<ChunkInfo>,
+}
+
+/// A stored chunk: offset, length, content hash, key.
+type Chunk = (u64, u64, Option<Hash>, String);
 
 #[derive(Deserialize)]
 struct BlobRef {
@@ -85,7 +120,7 @@ impl Gate {
         Ok(r.length)
     }
 
-    async fn chunks(&self, hash: &Hash) -> Result<Vec<(u64, u64, String)>, GateError> {
+    async fn chunks(&self, hash: &Hash) -> Result<Vec<Chunk>, GateError> {
         let prefix = layout::upload_prefix(hash);
         let mut out = Vec::new();
         let mut after: Option<String> = None;
@@ -95,8 +130,8 @@ impl Gate {
                 break;
             };
             for k in keys {
-                if let Some((o, l)) = layout::upload_chunk_range(&k) {
-                    out.push((o, l, k));
+                if let Some((o, l, h)) = layout::upload_chunk_range(&k) {
+                    out.push((o, l, h, k));
                 }
             }
             after = Some(last);
@@ -118,27 +153,43 @@ impl Gate {
             complete: true,
             received: vec![],
             missing_bytes: 0,
+            chunks: vec![],
         }
     }
 
     async fn status_or_join(&self, hash: &Hash, length: u64) -> Result<BlobStatus, GateError> {
-        // A join that finds a chunk gone (a concurrent join finished or discarded the upload)
-        // looks again; a store that keeps listing chunks it cannot read gets three tries.
+        // A join that finds a chunk gone (a concurrent join finished the upload) looks again; a
+        // store that keeps listing chunks it cannot read gets three tries.
         let mut attempts = 0;
         loop {
             if self.store.exists(&layout::blob(hash)).await? {
                 return Ok(Self::complete_status(hash, length));
             }
             let chunks = self.chunks(hash).await?;
-            let received = merge(chunks.iter().map(|(o, l, _)| (*o, o + l)).collect());
+            let received = merge(chunks.iter().map(|(o, l, _, _)| (*o, o + l)).collect());
             let have: u64 = received.iter().map(|[s, e]| e - s).sum();
             let missing_bytes = length - have.min(length);
             attempts += 1;
+            // Joined here in key order (where chunks overlap, the earlier offset's bytes, then
+            // the lower content hash's): the assembly of the one uploader, normally. When it
+            // does not hash right, some chunk is someone else's: nothing is discarded, and the
+            // uploader names its own chunks in a join request.
             if missing_bytes == 0 && attempts <= 3 {
-                if self.join(hash, length, chunks).await? {
-                    return Ok(Self::complete_status(hash, length));
+                let mut sorted = chunks.clone();
+                sorted.sort();
+                match self.join(hash, length, &sorted).await? {
+                    Joined::Complete => return Ok(Self::complete_status(hash, length)),
+                    Joined::ChunkGone => continue,
+                    Joined::Mismatch(actual) => {
+                        // Someone sent wrong bytes; nothing is discarded.
+                        self.metrics.inc("eds_blob_joins_failed_total");
+                        tracing::info!(
+                            blob = %hex::encode(hash),
+                            joined = %hex::encode(actual),
+                            "the chunks of an upload do not hash to the blob; kept for a join request"
+                        );
+                    }
                 }
-                continue;
             }
             return Ok(BlobStatus {
                 hash: hex::encode(hash),
@@ -146,34 +197,117 @@ impl Gate {
                 complete: false,
                 received,
                 missing_bytes,
+                chunks: chunks
+                    .into_iter()
+                    .map(|(offset, length, h, _)| ChunkInfo {
+                        offset,
+                        length,
+                        blake3: h.map(hex::encode),
+                    })
+                    .collect(),
             });
         }
     }
 
-    /// Joins chunks that cover the whole blob, checks the hash and stores it. Returns false
-    /// when a chunk vanished while reading (another replica finished or discarded the upload):
-    /// nothing is judged then, the caller re-reads the status.
-    async fn join(
-        &self,
-        hash: &Hash,
-        length: u64,
-        mut chunks: Vec<(u64, u64, String)>,
-    ) -> Result<bool, GateError> {
-        chunks.sort();
+    /// Joins `chunks` (sorted by offset; each reaching past the bytes joined before it, the
+    /// bytes already joined taken from the earlier chunk), checks the hash and stores the blob.
+    /// Never deletes a chunk unless the blob is stored.
+    async fn join(&self, hash: &Hash, length: u64, chunks: &[Chunk]) -> Result<Joined, GateError> {
         let mut data = Vec::with_capacity(length as usize);
-        for (o, l, key) in &chunks {
+        for (o, l, _, key) in chunks {
             if o + l <= data.len() as u64 {
                 continue;
             }
+            if *o > data.len() as u64 {
+                return Err(blob_err(
+                    "chunks_incomplete",
+                    format!("no chunk covers bytes {}..{o}", data.len()),
+                ));
+            }
             let Some(bytes) = self.store.get(key).await? else {
-                return Ok(self.store.exists(&layout::blob(hash)).await?);
+                return Ok(if self.store.exists(&layout::blob(hash)).await? {
+                    Joined::Complete
+                } else {
+                    Joined::ChunkGone
+                });
             };
             let skip = (data.len() as u64).saturating_sub(*o) as usize;
             data.extend_from_slice(bytes.get(skip..).unwrap_or_default());
         }
-        let keys: Vec<String> = chunks.into_iter().map(|(_, _, k)| k).collect();
-        self.finish_blob(hash, Bytes::from(data), &keys).await?;
-        Ok(true)
+        if data.len() as u64 != length {
+            return Err(blob_err(
+                "chunks_incomplete",
+                format!("the chunks cover {} of {length} bytes", data.len()),
+            ));
+        }
+        let actual = eds_shared::sign::blob_hash(&data);
+        if &actual != hash {
+            return Ok(Joined::Mismatch(actual));
+        }
+        self.store_blob(hash, Bytes::from(data)).await?;
+        Ok(Joined::Complete)
+    }
+
+    /// `POST /v1/blobs/{hash}/join`: joins exactly the chunks named, in order.
+    pub async fn join_chunks(
+        &self,
+        hash: &Hash,
+        req: &JoinRequest,
+    ) -> Result<BlobStatus, GateError> {
+        let length = self.blob_length(hash).await?;
+        if self.store.exists(&layout::blob(hash)).await? {
+            return Ok(Self::complete_status(hash, length));
+        }
+        let mut chunks: Vec<Chunk> = Vec::with_capacity(req.chunks.len());
+        for c in &req.chunks {
+            let h = c
+                .blake3
+                .as_deref()
+                .map(parse_hash)
+                .transpose()?
+                .ok_or_else(|| blob_err("invalid_hash", "a chunk without its blake3".into()))?;
+            if c.offset
+                .checked_add(c.length)
+                .is_none_or(|end| end > length)
+            {
+                return Err(blob_err(
+                    "chunk_out_of_range",
+                    format!(
+                        "chunk [{}, +{}) is outside the blob's {length} bytes",
+                        c.offset, c.length
+                    ),
+                ));
+            }
+            chunks.push((
+                c.offset,
+                c.length,
+                Some(h),
+                layout::upload_chunk(hash, c.offset, c.length, &h),
+            ));
+        }
+        match self.join(hash, length, &chunks).await? {
+            Joined::Complete => Ok(Self::complete_status(hash, length)),
+            Joined::ChunkGone => {
+                if self.store.exists(&layout::blob(hash)).await? {
+                    return Ok(Self::complete_status(hash, length));
+                }
+                Err(blob_err(
+                    "no_such_chunk",
+                    "a chunk named is not stored: ask GET /v1/blobs/{hash} and send it".into(),
+                ))
+            }
+            Joined::Mismatch(actual) => {
+                self.metrics.inc("eds_blob_joins_failed_total");
+                Err(blob_err(
+                    "blob_hash_mismatch",
+                    format!(
+                        "the chunks named hash to {}, not {}; nothing was discarded",
+                        hex::encode(actual),
+                        hex::encode(hash)
+                    ),
+                ))
+            }
+        }
     }
 
     /// Stores one chunk; completes the blob when every byte has arrived.
@@ -206,16 +340,28 @@ impl Gate {
         self.metrics.add("eds_blob_chunk_bytes_total", len);
         if offset == 0 && len == length {
             // The whole blob in one request: verify and store it (create-if-absent, so a blob
-            // stored before is left as it is).
-            self.finish_blob(hash, chunk, &[]).await?;
+            // stored before is left as it is). Wrong bytes are refused and not kept.
+            let actual = eds_shared::sign::blob_hash(&chunk);
+            if &actual != hash {
+                return Err(blob_err(
+                    "blob_hash_mismatch",
+                    format!(
+                        "the uploaded bytes hash to {}, not {}",
+                        hex::encode(actual),
+                        hex::encode(hash)
+                    ),
+                ));
+            }
+            self.store_blob(hash, chunk).await?;
             return Ok(Self::complete_status(hash, length));
         }
         if self.store.exists(&layout::blob(hash)).await? {
             return Ok(Self::complete_status(hash, length));
         }
+        let chunk_hash = eds_shared::sign::blob_hash(&chunk);
         self.store
             .put_if_absent(
-                &layout::upload_chunk(hash, offset, len),
+                &layout::upload_chunk(hash, offset, len, &chunk_hash),
                 chunk,
                 ObjectClass::State,
             )
@@ -223,32 +369,14 @@ impl Gate {
         self.status_or_join(hash, length).await
     }
 
-    async fn finish_blob(
-        &self,
-        hash: &Hash,
-        data: Bytes,
-        chunk_keys: &[String],
-    ) -> Result<(), GateError> {
-        let actual = eds_shared::sign::blob_hash(&data);
-        if &actual != hash {
-            for k in chunk_keys {
-                self.store.delete_state(k).await?;
-            }
-            return Err(blob_err(
-                "blob_hash_mismatch",
-                format!(
-                    "the uploaded bytes hash to {}, not {}; upload discarded",
-                    hex::encode(actual),
-                    hex::encode(hash)
-                ),
-            ));
-        }
+    /// Writes a verified blob as evidence, then deletes every chunk of its upload.
+    async fn store_blob(&self, hash: &Hash, data: Bytes) -> Result<(), GateError> {
         self.store
             .put_if_absent(&layout::blob(hash), data, ObjectClass::Evidence)
             .await?;
         self.metrics.inc("eds_blobs_stored_total");
-        for k in chunk_keys {
-            self.store.delete_state(k).await?;
+        for (_, _, _, k) in self.chunks(hash).await? {
+            self.store.delete_state(&k).await?;
         }
         Ok(())
     }
@@ -263,6 +391,15 @@ impl Gate {
                 message: format!("blob {} is not stored (yet)", hex::encode(hash)),
             })
     }
+}
+
+/// How a join ended (store failures aside).
+enum Joined {
+    Complete,
+    /// A chunk vanished while reading (a concurrent join completed the blob, or is doing so).
+    ChunkGone,
+    /// The joined bytes hash to this instead.
+    Mismatch(Hash),
 }
 
 #[cfg(test)]

@@ -6,7 +6,7 @@
 //! blobs/{blake3}                               evidence  blob content
 //! blobrefs/{blake3}                            evidence  JSON {device, sequence, name, length}: the record that first referenced it
 //! checkpoints/{device}/{size:020}              evidence  device checkpoint countersigned by the cloud
-//! uploads/{blake3}/{offset:020}-{len:020}      state     a received chunk of a blob upload
+//! uploads/{blake3}/{offset:020}-{len:020}-{chunk blake3}  state  a received chunk of a blob upload
 //! outbox/{record_hash}                         state     a flag waiting to be published
 //! delivered/{sink}/{record_hash}               state     marker: the flag reached that sink
 //! flagframes/{device}/{seq:020}/{record_hash}  evidence  a verified flag frame (VDES), as received
@@ -58,15 +58,34 @@ pub fn checkpoints_prefix(device: &str) -> String {
     format!("checkpoints/{device}/")
 }
 
-/// Key of an uploaded chunk of `len` bytes at `offset`.
-pub fn upload_chunk(hash: &[u8; 32], offset: u64, len: u64) -> String {
-    format!("uploads/{}/{offset:020}-{len:020}", hex::encode(hash))
+/// Key of an uploaded chunk of `len` bytes at `offset` whose content has the BLAKE3
+/// `chunk_hash`: two different chunks for one range are two objects.
+pub fn upload_chunk(hash: &[u8; 32], offset: u64, len: u64, chunk_hash: &[u8; 32]) -> String {
+    format!(
+        "uploads/{}/{offset:020}-{len:020}-{}",
+        hex::encode(hash),
+        hex::encode(chunk_hash)
+    )
 }
 
-/// Parses `(offset, len)` out of an upload chunk key.
-pub fn upload_chunk_range(key: &str) -> Option<(u64, u64)> {
-    let (o, l) = key.rsplit('/').next()?.split_once('-')?;
-    Some((o.parse().ok()?, l.parse().ok()?))
+/// Parses `(offset, len, chunk BLAKE3)` out of an upload chunk key (the hash is `None` in a
+/// key of the earlier `{offset}-{len}` form).
+pub fn upload_chunk_range(key: &str) -> Option<(u64, u64, Option<[u8; 32]>)> {
+    let mut parts = key.rsplit('/').next()?.split('-');
+    let o = parts.next()?.parse().ok()?;
+    let l = parts.next()?.parse().ok()?;
+    let h = match parts.next() {
+        None => None,
+        Some(hex) => {
+            let mut h = [0u8; 32];
+            hex::decode_to_slice(hex, &mut h).ok()?;
+            Some(h)
+        }
+    };
+    if parts.next().is_some() {
+        return None;
+    }
+    Some((o, l, h))
 }
 
 /// Prefix of a blob's uploaded chunks.
@@ -147,6 +166,14 @@ mod tests {
         assert!(e.starts_with(&effects_prefix("d")));
         assert_eq!(record_seq(&e), Some(12));
         assert!(!crate::store::is_evidence_key(&e));
+        let c = upload_chunk(&[1; 32], 5, 7, &[0xcd; 32]);
+        crate::store::validate_key(&c).unwrap();
+        assert!(c.starts_with(&upload_prefix(&[1; 32])));
+        assert_eq!(upload_chunk_range(&c), Some((5, 7, Some([0xcd; 32]))));
+        assert_eq!(
+            upload_chunk_range("uploads/x/00005-00007"),
+            Some((5, 7, None))
+        );
         let l = lease(&[0xab; 32], 3);
         crate::store::validate_key(&l).unwrap();
         assert!(l.starts_with(&lease_prefix(&[0xab; 32])));

@@ -605,7 +605,12 @@ async fn an_upload_left_unjoined_is_completed_by_the_next_status_request() {
         let off = (i * 40_000) as u64;
         store
             .put_if_absent(
-                &eds_cloud::layout::upload_chunk(&hash, off, part.len() as u64),
+                &eds_cloud::layout::upload_chunk(
+                    &hash,
+                    off,
+                    part.len() as u64,
+                    &eds_shared::sign::blob_hash(part),
+                ),
                 bytes::Bytes::copy_from_slice(part),
                 eds_cloud::store::ObjectClass::State,
             )

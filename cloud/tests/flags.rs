@@ -884,11 +884,7 @@ async fn replicas_sharing_a_store_lose_nothing() {
             e.record_hash
         );
     }
-    assert!(store
-        .list("leases/", None, 100)
-        .await
-        .unwrap()
-        .is_empty());
+    assert!(store.list("leases/", None, 100).await.unwrap().is_empty());
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -919,7 +915,11 @@ async fn a_valid_lease_of_another_replica_is_respected_and_an_expired_one_taken_
         .await
         .unwrap();
     let s = outbox.run_once().await.unwrap();
-    assert_eq!((s.published, s.leased_elsewhere, s.pending), (0, 1, 1), "{s:?}");
+    assert_eq!(
+        (s.published, s.leased_elsewhere, s.pending),
+        (0, 1, 1),
+        "{s:?}"
+    );
     // Its holder died: once the lease expired, the next generation is taken and published.
     store
         .put_if_absent(

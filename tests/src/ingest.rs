@@ -154,10 +154,7 @@ r = sqs.create_queue(QueueName=sys.argv[2],
                      Attributes={"FifoQueue": "true", "ContentBasedDeduplication": "false"})
 print(r["QueueUrl"])
 "#,
-        &[
-            &services().moto_url,
-            &format!("{}.fifo", unique_name(tag)),
-        ],
+        &[&services().moto_url, &format!("{}.fifo", unique_name(tag))],
     );
     out.trim().to_owned()
 }
@@ -647,9 +644,10 @@ impl Subscriber {
             {
                 Ok((_, l)) if l.starts_with(&self.prefix) && l.contains(' ') => {
                     let (_, payload) = l.split_once(' ').expect("-v prints 'topic payload'");
-                    return Some(serde_json::from_str(payload).unwrap_or_else(|e| {
-                        panic!("the payload is not JSON ({e}): {payload}")
-                    }));
+                    return Some(
+                        serde_json::from_str(payload)
+                            .unwrap_or_else(|e| panic!("the payload is not JSON ({e}): {payload}")),
+                    );
                 }
                 Ok(_) => {}
                 Err(_) => return None,

@@ -16,7 +16,20 @@ const OWN_BINS: [&str; 1] = ["eds-linksim"];
 /// Path of a workspace binary (`eds`, `eds-verify`, `eds-cloud`, or this package's
 /// `eds-linksim`), building the workspace's binaries once per test process so that
 /// `cargo test -p eds-tests` works on its own.
+///
+/// `EDS_BIN_DIR`, when set, names a directory holding the binaries, used as it is (nothing is
+/// built): for a target directory shared with other checkouts, whose builds replace the
+/// binaries in it.
 pub fn bin(name: &str) -> PathBuf {
+    if let Some(dir) = std::env::var_os("EDS_BIN_DIR") {
+        let path = PathBuf::from(dir).join(name);
+        assert!(
+            path.exists(),
+            "{} does not exist (EDS_BIN_DIR)",
+            path.display()
+        );
+        return path;
+    }
     static BUILT: OnceLock<()> = OnceLock::new();
     static BUILT_OWN: OnceLock<()> = OnceLock::new();
     let dir = target_dir();

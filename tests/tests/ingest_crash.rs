@@ -141,8 +141,11 @@ fn every_flag_and_blob_survives_fifty_sigkills_of_the_ingest() {
         );
         cycles += 1;
         let mut cloud = Cloud::start(&config, &log);
+        // The first request loads the device's state (replaying its records, and re-running
+        // the side effects of the tail the last kill left); the kill window is for the push.
+        cloud_head(&cloud.url, DEVICE);
         let mut pushing = spawn_push(&db, &cloud.url, &PUSH_ARGS);
-        std::thread::sleep(Duration::from_millis(30 + rng.below(900)));
+        std::thread::sleep(Duration::from_millis(20 + rng.below(1200)));
         let running = pushing.try_wait().unwrap().is_none();
         cloud.kill();
         let run = finish_push(pushing);

@@ -250,3 +250,78 @@ fn a_replica_serves_what_another_replica_stored() {
     );
     assert_eq!(status, 200, "{v}");
 }
+
+/// #10: two replicas on one bucket, both publishing flags to the shared Mosquitto and one SQS
+/// queue, each fed the same 40-flag ledger at once. Each outbox entry is published under its
+/// lease by one replica only: the subscriber gets every flag exactly once (before the leases,
+/// up to 14 of 40 arrived twice).
+#[test]
+fn two_replicas_publish_each_flag_once() {
+    const FLAGS: u64 = 40;
+    let s = services();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let device = "race-flags-1";
+    let key = eds_shared::keys::generate();
+    {
+        let ledger = Ledger::open(&dir.join("a")).unwrap();
+        let dev = eds_proto::record::DeviceId::new(device).unwrap();
+        let entries: Vec<eds_edge::ledger::Entry> = (0..FLAGS)
+            .map(|i| {
+                eds_edge::ledger::Entry::new(eds_proto::record::RecordKind::Flag, dev.clone())
+                    .with_payload(format!("{{\"deviation_mm\":{i},\"class\":\"crack\"}}").into())
+            })
+            .collect();
+        ledger.append_batch(&key, entries).unwrap();
+    }
+    copy_dir(&dir.join("a"), &dir.join("b"));
+    let queue = create_fifo_queue("eds-race-flags");
+    let bucket = unique_name("race-flags");
+    let replica = |name: &str| {
+        let config = write_config(
+            &dir.join(format!("cloud-{name}.toml")),
+            &dir.join("cloud.key"),
+            &s3_store(&bucket),
+            &[(device, &pubkey_hex(&key))],
+            &flags_config(&queue, &unique_name(&format!("eds-race-{name}"))),
+        );
+        Cloud::start(&config, &dir.join(format!("cloud-{name}.log")))
+    };
+    let (one, two) = (replica("one"), replica("two"));
+    let sub = Subscriber::start(
+        &s.mqtt_host,
+        s.mqtt_port,
+        &format!("eds/flags/{device}"),
+        1000,
+    );
+    let pa = spawn_push(&dir.join("a"), &one.url, &["--batch-records", "4"]);
+    let pb = spawn_push(&dir.join("b"), &two.url, &["--batch-records", "4"]);
+    let (a, b) = (finish_push(pa), finish_push(pb));
+    assert_eq!(a.code, 0, "{a:?}\n{}", logs(&one, &two));
+    assert_eq!(b.code, 0, "{b:?}\n{}", logs(&one, &two));
+
+    let mut got: Vec<String> = Vec::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while (got.len() as u64) < FLAGS && std::time::Instant::now() < deadline {
+        if let Some(v) = sub.next_message(std::time::Duration::from_secs(2)) {
+            got.push(v["record_hash"].as_str().unwrap().to_owned());
+        }
+    }
+    // Time for a second copy to show up (both publishers pass at least every second).
+    while let Some(v) = sub.next_message(std::time::Duration::from_secs(4)) {
+        got.push(v["record_hash"].as_str().unwrap().to_owned());
+    }
+    let distinct: std::collections::HashSet<&String> = got.iter().collect();
+    eprintln!(
+        "MQTT: {} messages, {} distinct flags",
+        got.len(),
+        distinct.len()
+    );
+    assert_eq!(distinct.len() as u64, FLAGS, "{}", logs(&one, &two));
+    assert_eq!(got.len() as u64, FLAGS, "flags delivered twice");
+    let sqs = sqs_drain(&queue, FLAGS as usize, 60);
+    let sqs_distinct: std::collections::HashSet<&String> = sqs.iter().collect();
+    assert_eq!(sqs_distinct.len() as u64, FLAGS, "{sqs:?}");
+    assert!(s3_keys(&bucket, "outbox/").is_empty());
+    assert!(s3_keys(&bucket, "leases/").is_empty());
+}

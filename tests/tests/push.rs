@@ -313,3 +313,120 @@ fn a_receipt_from_an_untrusted_cloud_key_is_not_stored() {
     assert_eq!(p.code, 0, "{p:?}");
     assert!(receipt_in_ledger(&db, 1).is_some());
 }
+
+/// A 3 MB blob of a stored record, its record pushed (`POST records`), nothing of it uploaded.
+fn stored_record_with_a_blob(
+    dir: &Path,
+    device: &str,
+    tag: &str,
+) -> (Cloud, std::path::PathBuf, Vec<u8>, String, String) {
+    let key = dir.join("device.key");
+    let pubkey = keygen(&key);
+    let db = dir.join("ledger");
+    let content = pseudo_random(tag, 3_000_000);
+    let scan = write(dir, "scan.bin", &content);
+    append(&db, &key, device, "sweep", &[&scan], None);
+    let cloud = start_cloud(dir, &[(device, &pubkey)]);
+    let body = {
+        let ledger = Ledger::open_existing(&db).unwrap();
+        let mut s = Vec::new();
+        eds_proto::stream::write_header(&mut s);
+        eds_proto::stream::write_frame(&mut s, &ledger.get(0).unwrap().unwrap());
+        s
+    };
+    let (status, v) = http_send(
+        "POST",
+        &format!("{}/v1/devices/{device}/records", cloud.url),
+        "application/vnd.edgesentry.records",
+        &body,
+    );
+    assert_eq!(status, 200, "{v}");
+    let hash = hex::encode(blake3::hash(&content).as_bytes());
+    (cloud, db, content, hash, pubkey)
+}
+
+fn put_chunk(cloud: &Cloud, hash: &str, offset: u64, bytes: &[u8]) -> (u16, serde_json::Value) {
+    http_send(
+        "PUT",
+        &format!("{}/v1/blobs/{hash}/chunks/{offset}", cloud.url),
+        "application/octet-stream",
+        bytes,
+    )
+}
+
+fn stored_blob_is(cloud: &Cloud, hash: &str, content: &[u8]) {
+    let (status, stored) = http_get(&format!("{}/v1/blobs/{hash}/content", cloud.url));
+    assert_eq!(status, 200);
+    assert!(
+        stored == content,
+        "the stored blob differs from the original"
+    );
+}
+
+/// #10, first attack: the device sent 1 MiB of a 3 MB blob; a stranger sends one wrong chunk
+/// for all the rest. The join fails, but discards nothing: the device's MiB stays received,
+/// and the push sends exactly the bytes it had not sent.
+#[test]
+fn a_strangers_wrong_chunk_does_not_wipe_a_devices_partial_upload() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let device = "robot-poison-1";
+    let (cloud, db, content, hash, _) = stored_record_with_a_blob(dir, device, "poison-1");
+    let (status, v) = put_chunk(&cloud, &hash, 0, &content[..CHUNK as usize]);
+    assert_eq!(status, 200, "{v}");
+    let junk = vec![0x55u8; content.len() - CHUNK as usize];
+    let (status, v) = put_chunk(&cloud, &hash, CHUNK, &junk);
+    assert_eq!(status, 200, "{v}");
+    assert_eq!(v["complete"], false, "{v}");
+    let (_, body) = http_get(&format!("{}/v1/blobs/{hash}", cloud.url));
+    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(v["received"], serde_json::json!([[0, 3_000_000]]), "{v}");
+    let device_chunk = serde_json::json!({
+        "offset": 0, "length": CHUNK,
+        "blake3": hex::encode(blake3::hash(&content[..CHUNK as usize]).as_bytes()),
+    });
+    assert!(
+        v["chunks"].as_array().unwrap().contains(&device_chunk),
+        "the device's chunk is gone: {v}"
+    );
+
+    let p = push(&db, &cloud.url, &[]);
+    assert_eq!(p.code, 0, "{p:?}\n{}", cloud.log());
+    assert_eq!(
+        n(&p.json, "blob_bytes_sent"),
+        content.len() as u64 - CHUNK,
+        "{}",
+        p.json
+    );
+    stored_blob_is(&cloud, &hash, &content);
+    // The stranger's chunk went with the upload.
+    let (_, body) = http_get(&format!("{}/v1/blobs/{hash}", cloud.url));
+    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(v["complete"], true, "{v}");
+}
+
+/// #10, second attack: wrong chunks pre-seeded where the device will send its own (the same
+/// offset and length as the device's first chunk, and the rest). The device's chunks are
+/// stored beside them, and the push sends the blob's bytes once: not 4.05 MB for 3 MB.
+#[test]
+fn pre_seeded_wrong_chunks_cost_the_push_no_extra_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let device = "robot-poison-2";
+    let (cloud, db, content, hash, pubkey) = stored_record_with_a_blob(dir, device, "poison-2");
+    let (status, v) = put_chunk(&cloud, &hash, 0, &vec![0xaau8; CHUNK as usize]);
+    assert_eq!(status, 200, "{v}");
+    let (status, v) = put_chunk(&cloud, &hash, 2 * CHUNK, &vec![0xbbu8; 100_000]);
+    assert_eq!(status, 200, "{v}");
+
+    let p = push(&db, &cloud.url, &[]);
+    assert_eq!(p.code, 0, "{p:?}\n{}", cloud.log());
+    let v = &p.json;
+    assert_eq!(n(v, "blob_bytes_sent"), content.len() as u64, "{v}");
+    assert_eq!(n(v, "chunks_sent"), 3, "{v}");
+    assert_eq!(n(v, "blob_retries"), 0, "{v}");
+    stored_blob_is(&cloud, &hash, &content);
+    let bundle = fetch_bundle(&cloud.url, device, &dir.join("download"));
+    let (code, verdict) = eds_verify(&bundle, &pubkey);
+    assert_eq!(code, 0, "{verdict}");
+}

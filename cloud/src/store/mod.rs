@@ -121,6 +121,6 @@ pub fn is_evidence_key(key: &str) -> bool {
         "effects/",
         "leases/",
     ]
-        .iter()
-        .any(|p| key.starts_with(p))
+    .iter()
+    .any(|p| key.starts_with(p))
 }

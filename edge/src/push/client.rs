@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use eds_proto::record::Hash;
 use serde::de::DeserializeOwned;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Media type of record streams (`EDSRECS1`).
 pub const RECORDS_MEDIA_TYPE: &str = "application/vnd.edgesentry.records";
@@ -221,9 +221,65 @@ pub struct BlobStatus {
     pub received: Vec<[u64; 2]>,
     /// Bytes still missing.
     pub missing_bytes: u64,
+    /// Every chunk the server holds, with its BLAKE3 (from anyone: trust only those that match
+    /// your own bytes, [`BlobStatus::own_chunks`]).
+    #[serde(default)]
+    pub chunks: Vec<ChunkInfo>,
+}
+
+/// A chunk the server holds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ChunkInfo {
+    /// Offset in the blob.
+    pub offset: u64,
+    /// Length.
+    pub length: u64,
+    /// BLAKE3 of its bytes, hex (`None` from an older server).
+    #[serde(default)]
+    pub blake3: Option<String>,
+}
+
+impl ChunkInfo {
+    /// The chunk of `content` at `offset`.
+    pub fn of(content: &[u8], offset: u64, length: u64) -> ChunkInfo {
+        let bytes = &content[offset as usize..(offset + length) as usize];
+        ChunkInfo {
+            offset,
+            length,
+            blake3: Some(hex::encode(eds_shared::sign::blob_hash(bytes))),
+        }
+    }
 }
 
 impl BlobStatus {
+    /// The server's chunks that are bytes of `content` (the blob the caller holds): a chunk
+    /// sent by anyone else with other bytes is not among them.
+    pub fn own_chunks(&self, content: &[u8]) -> Vec<ChunkInfo> {
+        self.chunks
+            .iter()
+            .filter(|c| {
+                c.offset
+                    .checked_add(c.length)
+                    .is_some_and(|end| end <= content.len() as u64)
+                    && c.blake3.is_some()
+                    && ChunkInfo::of(content, c.offset, c.length).blake3 == c.blake3
+            })
+            .cloned()
+            .collect()
+    }
+
+    /// [`BlobStatus::missing_ranges`] counting only the chunks in `own`.
+    pub fn missing_except(&self, own: &[ChunkInfo]) -> Vec<(u64, u64)> {
+        BlobStatus {
+            received: own
+                .iter()
+                .map(|c| [c.offset, c.offset + c.length])
+                .collect(),
+            ..self.clone()
+        }
+        .missing_ranges()
+    }
+
     /// The byte ranges `[start, end)` of `0..length` the server does not have, in order.
     pub fn missing_ranges(&self) -> Vec<(u64, u64)> {
         if self.complete {
@@ -521,6 +577,18 @@ impl Client {
         )
     }
 
+    /// Asks the server to join exactly these chunks (in offset order, together covering the
+    /// blob) into the blob; returns the status after it.
+    pub fn join_blob(&self, hash: &Hash, chunks: &[ChunkInfo]) -> Result<BlobStatus, ClientError> {
+        let body =
+            serde_json::to_vec(&serde_json::json!({ "chunks": chunks })).expect("chunks serialize");
+        self.json(
+            "POST",
+            &format!("/v1/blobs/{}/join", hex::encode(hash)),
+            Some(("application/json", &body)),
+        )
+    }
+
     /// Submits one compact signed flag frame (docs/formats.md § Uplink frames) ahead of its
     /// record.
     pub fn post_flag_frame(&self, device: &str, frame: &[u8]) -> Result<FrameAck, ClientError> {
@@ -595,6 +663,7 @@ mod tests {
             complete: false,
             received: received.to_vec(),
             missing_bytes: 0,
+            chunks: vec![],
         }
     }
 

@@ -486,30 +486,40 @@ fn upload_blob(
                 break;
             }
         }
-        let mut ranges = status.missing_ranges();
-        if ranges.is_empty() {
-            if length == 0 {
-                ranges = vec![(0, 0)];
-            } else if round > 0 {
-                // Every byte arrived, yet the blob is not complete: another replica may be
-                // joining the chunks right now (round 0 gave it time), or one stopped before it
-                // could. Sending the last chunk again makes this server join them.
-                ranges = vec![(length.saturating_sub(chunk_bytes as u64), length)];
-            }
+        // Chunk uploads are open to anyone: only the server's chunks that are our bytes count
+        // (a stranger's chunk for a range neither stops us from sending ours nor replaces it).
+        let mut own = status.own_chunks(content);
+        let mut ranges = status.missing_except(&own);
+        if ranges.is_empty() && length == 0 {
+            ranges = vec![(0, 0)];
         }
         match send_ranges(client, hash, content, &ranges, chunk_bytes, summary) {
-            Ok((n, last)) => {
+            Ok((n, last, sent_chunks)) => {
                 sent += n;
+                own.extend(sent_chunks);
                 if let Some(last) = last {
                     status = last;
                 }
             }
-            // Our bytes do hash to `hash` (checked above): the server joined a partial set of
-            // chunks, which happens when another replica completes the blob at the same time
-            // and deletes the chunks. It discarded the upload; ask again.
-            Err(PushError::Client { source, .. })
-                if source.code() == Some("blob_hash_mismatch") => {}
             Err(e) => return Err(e),
+        }
+        if status.complete {
+            break;
+        }
+        if length > 0 {
+            // Every byte is there as our chunks, yet the blob is not complete: other chunks
+            // compete with ours (or a replica stopped before joining). Ask for exactly ours.
+            match client.join_blob(hash, &cover(&own, length)) {
+                Ok(s) => status = s,
+                // A chunk of ours vanished (a concurrent join completed the blob, or a
+                // stranger's cut chunk was ours only in part): ask again.
+                Err(e)
+                    if matches!(
+                        e.code(),
+                        Some("blob_hash_mismatch" | "no_such_chunk" | "chunks_incomplete")
+                    ) => {}
+                Err(e) => return Err(at("joining a blob's chunks")(e)),
+            }
         }
         if status.complete {
             break;
@@ -539,9 +549,10 @@ fn send_ranges(
     ranges: &[(u64, u64)],
     chunk_bytes: usize,
     summary: &mut PushSummary,
-) -> Result<(u64, Option<client::BlobStatus>), PushError> {
+) -> Result<(u64, Option<client::BlobStatus>, Vec<client::ChunkInfo>), PushError> {
     let mut sent = 0;
     let mut last = None;
+    let mut chunks = Vec::new();
     for &(start, end) in ranges {
         let mut offset = start;
         loop {
@@ -554,6 +565,7 @@ fn send_ranges(
             );
             summary.chunks_sent += 1;
             summary.blob_bytes_sent += chunk.len() as u64;
+            chunks.push(client::ChunkInfo::of(content, offset, chunk.len() as u64));
             sent += chunk.len() as u64;
             offset = stop;
             if offset >= end {
@@ -561,7 +573,26 @@ fn send_ranges(
             }
         }
     }
-    Ok((sent, last))
+    Ok((sent, last, chunks))
+}
+
+/// Chunks of `own` that cover `0..length`, in offset order, each reaching past the previous
+/// ones (the server's join order); as far as `own` goes.
+fn cover(own: &[client::ChunkInfo], length: u64) -> Vec<client::ChunkInfo> {
+    let mut out: Vec<client::ChunkInfo> = Vec::new();
+    let mut pos = 0;
+    while pos < length {
+        let Some(best) = own
+            .iter()
+            .filter(|c| c.offset <= pos && c.offset + c.length > pos)
+            .max_by_key(|c| c.offset + c.length)
+        else {
+            break;
+        };
+        pos = best.offset + best.length;
+        out.push(best.clone());
+    }
+    out
 }
 
 /// A receipt must be our checkpoint, signed by the device and countersigned by the key the
