@@ -264,7 +264,7 @@ fn two_replicas_publish_each_flag_once() {
     let device = "race-flags-1";
     let key = eds_shared::keys::generate();
     {
-        let ledger = Ledger::open(&dir.join("a")).unwrap();
+        let ledger = Ledger::open(dir.join("a")).unwrap();
         let dev = eds_proto::record::DeviceId::new(device).unwrap();
         let entries: Vec<eds_edge::ledger::Entry> = (0..FLAGS)
             .map(|i| {
