@@ -805,3 +805,60 @@ async fn a_cut_chunk_keeps_what_arrived() {
         "{v}"
     );
 }
+
+/// #10: a record stored by a replica killed before its side effects (its blob references) gets
+/// them from the next replica that loads the device, or from a blob call for one of them, so
+/// the upload is accepted although the device never re-sends the record.
+#[tokio::test(flavor = "multi_thread")]
+async fn side_effects_of_a_record_stored_by_a_killed_replica_are_re_established() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = five_records();
+    let gate = local_gate(dir.path(), &[d.registry_entry("active")]);
+    let store = gate.store().clone();
+    let app = router(gate);
+    let (s, _) = json(&app, "POST", "/v1/devices/robot-7/records", batch(&d, 0..1)).await;
+    assert_eq!(s, StatusCode::OK);
+    // The killed replica wrote record 1 (which references two blobs), nothing after it.
+    store
+        .put_if_absent(
+            &eds_cloud::layout::record("robot-7", 1),
+            bytes::Bytes::copy_from_slice(&d.records[1].bytes),
+            eds_cloud::store::ObjectClass::Evidence,
+        )
+        .await
+        .unwrap();
+    let h = hex::encode(eds_shared::sign::blob_hash(&d.blobs[1]));
+    assert!(!store.exists(&format!("blobrefs/{h}")).await.unwrap());
+
+    // A restarted replica, asked for the blob before anything else: it re-checks the tails.
+    let restarted = router(local_gate(dir.path(), &[d.registry_entry("active")]));
+    let (s, v) = json(&restarted, "GET", &format!("/v1/blobs/{h}"), vec![]).await;
+    assert_eq!(
+        (s, v["complete"].as_bool()),
+        (StatusCode::OK, Some(false)),
+        "{v}"
+    );
+    let markers = store
+        .list(&eds_cloud::layout::effects_prefix("robot-7"), None, 10)
+        .await
+        .unwrap();
+    assert_eq!(markers, vec![eds_cloud::layout::effects("robot-7", 2)]);
+
+    // The device resumes after its head (record 1 is not sent again) and uploads the blobs.
+    let (s, v) = json(&restarted, "GET", "/v1/devices/robot-7/head", vec![]).await;
+    assert_eq!((s, v["records"].as_u64()), (StatusCode::OK, Some(2)), "{v}");
+    let (s, v) = json(
+        &restarted,
+        "POST",
+        "/v1/devices/robot-7/records",
+        batch(&d, 2..5),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK, "{v}");
+    upload_blobs(&restarted, &d, 40_000).await;
+    let markers = store
+        .list(&eds_cloud::layout::effects_prefix("robot-7"), None, 10)
+        .await
+        .unwrap();
+    assert_eq!(markers, vec![eds_cloud::layout::effects("robot-7", 5)]);
+}
