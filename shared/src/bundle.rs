@@ -70,12 +70,13 @@ pub fn device_origin(device_id: &str) -> String {
 #[non_exhaustive]
 pub enum BundleError {
     /// File system error on a path.
-    #[error("{path}: {source}")]
+    // `error`, not `source`: the message already carries it, and `{:#}` would print it twice.
+    #[error("{path}: {error}")]
     Io {
         /// Path involved.
         path: PathBuf,
         /// Underlying error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The output folder exists and is not empty.
     #[error("{0}: already exists and is not empty")]
@@ -89,9 +90,9 @@ pub enum BundleError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> BundleError + '_ {
-    move |source| BundleError::Io {
+    move |error| BundleError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     }
 }
 
@@ -625,7 +626,7 @@ pub fn verify_bundle_with(
         Entry::Missing => {
             return Err(BundleError::Io {
                 path: records_path,
-                source: std::io::ErrorKind::NotFound.into(),
+                error: std::io::ErrorKind::NotFound.into(),
             })
         }
         Entry::NotRegular(kind) => {

@@ -120,11 +120,13 @@ impl Schedule {
     }
 }
 
-/// SplitMix64, enough for reproducible cut schedules.
-struct SplitMix(u64);
+/// SplitMix64, enough for reproducible cut schedules and test randomness.
+#[derive(Debug, Clone)]
+pub struct SplitMix(pub u64);
 
 impl SplitMix {
-    fn next(&mut self) -> u64 {
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -132,9 +134,14 @@ impl SplitMix {
         z ^ (z >> 31)
     }
 
+    /// Below `n` (n > 0; the modulo bias is irrelevant for tests).
+    pub fn below(&mut self, n: u64) -> u64 {
+        self.next_u64() % n
+    }
+
     /// Uniform in `[mean / 2, 3 mean / 2]`.
     fn around(&mut self, mean: Duration) -> Duration {
-        let unit = (self.next() >> 11) as f64 / (1u64 << 53) as f64;
+        let unit = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
         mean.mul_f64(0.5 + unit)
     }
 }

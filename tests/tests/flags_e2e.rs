@@ -10,23 +10,6 @@ use serde_json::{json, Value};
 
 const DEVICE: &str = "flag-rig-1";
 
-fn create_fifo_queue() -> String {
-    let out = python(
-        r#"
-import sys, boto3
-sqs = boto3.client("sqs", endpoint_url=sys.argv[1], region_name="us-east-1")
-r = sqs.create_queue(QueueName=sys.argv[2],
-                     Attributes={"FifoQueue": "true", "ContentBasedDeduplication": "false"})
-print(r["QueueUrl"])
-"#,
-        &[
-            &services().moto_url,
-            &format!("{}.fifo", unique_name("eds-e2e-flags")),
-        ],
-    );
-    out.trim().to_owned()
-}
-
 /// Receives (and deletes) the queue's messages until at least one arrived or `secs` passed;
 /// each as `{"body": <json>, "record_hash": <message attribute>}`.
 fn sqs_receive(queue_url: &str, secs: u64) -> Vec<Value> {
@@ -71,7 +54,7 @@ fn a_pushed_flag_reaches_mqtt_and_sqs_with_its_record_hash() {
     let flag_hash = append(&db, &key, DEVICE, "flag", &[], Some(&payload));
     append(&db, &key, DEVICE, "mission_end", &[], None);
 
-    let queue_url = create_fifo_queue();
+    let queue_url = create_fifo_queue("eds-e2e-flags");
     let flags = format!(
         "[flags]\nretry_interval_secs = 1\n\n[flags.mqtt]\nhost = {:?}\nport = {}\nclient_id = {:?}\n\n[flags.sqs]\nqueue_url = {queue_url:?}\nendpoint = {:?}\nregion = \"us-east-1\"\n",
         s.mqtt_host,

@@ -27,21 +27,6 @@ const MORE: u64 = 25;
 const KILLS: usize = 50;
 const PUSH_ARGS: [&str; 4] = ["--batch-records", "5", "--chunk-bytes", "65536"];
 
-/// splitmix64.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n
-    }
-}
-
 /// Appends `n` flag records, each with a small scan blob and a photo (every 10th one taking
 /// several chunks).
 fn append_flags(db: &Path, key: &SigningKey, n: u64) {
@@ -103,7 +88,7 @@ fn every_flag_and_blob_survives_fifty_sigkills_of_the_ingest() {
                 .as_nanos() as u64
         });
     eprintln!("ingest crash test: EDS_CRASH_SEED={seed}");
-    let mut rng = Rng(seed);
+    let mut rng = eds_tests::linksim::SplitMix(seed);
 
     let s = services();
     let tmp = tempfile::tempdir().unwrap();
