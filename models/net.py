@@ -5,14 +5,17 @@ semantics), plus the contract's post-processing.
 Graph (input `maps` [N, 2, H, W], H and W multiples of 16):
 
 * e = ch0, m = ch1, A = e m.
-* fine residual: f1 = clip(100 (e - box9(A) / (box9(m) + eps)) m, -3, 3) (centimetres,
-  separable 9 x 9 box mean over the valid pixels): invariant to a constant offset of e.
+* fine residuals: r = 100 (e - box9(A) / (box9(m) + eps)) m (centimetres, separable 9 x 9
+  box mean over the valid pixels; invariant to a constant offset of e); f1 = [clip(r, -3, 3),
+  clip(r, -20, 20) / 4] (the wide copy tells a panel's 1-2.5 cm step from a reveal's
+  decimetres, which look alike once clipped to 3 cm).
 * A4, M4 = 4 x 4 / stride-4 average pools of A and m; e4 = A4 / (M4 + eps);
-  for k in (9, 31) cells: fk = clip(100 (e4 - boxk(A4) / (boxk(M4) + eps)) M4, -5, 5).
-* trunk: relu(conv4x4/4([f1, m])) (12 ch) ++ [f9, f31, M4] -> 3 x 3 convs, dilations 1, 2, 4,
-  8, 16, 1 (24 ch, relu) -> 1 x 1 conv (4) -> softmax over channels = `scores`
-  [N, 4, H/4, W/4]. The 1 x 1 conv is exported multiplied by a temperature factor T >= 1
-  chosen on training maps (same argmax, larger margin over the fixed 0.5 threshold).
+  rk = 100 (e4 - boxk(A4) / (boxk(M4) + eps)) M4 for k in (9, 31) cells;
+  s4 = [clip(r9, -5, 5), clip(r31, -5, 5), clip(r9, -20, 20) / 4, M4].
+* trunk: relu(conv4x4/4([f1, m])) (12 ch) ++ s4 -> 3 x 3 convs, dilations 1, 2, 4, 8, 16, 1
+  (24 ch, relu) -> 1 x 1 conv (4) -> softmax over channels = `scores` [N, 4, H/4, W/4].
+  The 1 x 1 conv is exported calibrated: multiplied by a temperature T and with a bias b
+  added to the background logit (both chosen on training maps, see train.py).
 """
 
 import numpy as np
@@ -22,12 +25,13 @@ EPS = 1e-6
 C1 = 12
 CH = 24
 DILATIONS = (1, 2, 4, 8, 16, 1)
+MIN_CELLS = 4
 CLASSES = ["background", "surface_void", "misalignment", "rebar_exposure"]
 
 
 def param_shapes():
-    shapes = {"w0": (C1, 2, 4, 4), "b0": (C1,)}
-    cin = C1 + 3
+    shapes = {"w0": (C1, 3, 4, 4), "b0": (C1,)}
+    cin = C1 + 4
     for i, _ in enumerate(DILATIONS):
         shapes[f"w{i + 1}"] = (CH, cin, 3, 3)
         shapes[f"b{i + 1}"] = (CH,)
@@ -87,13 +91,23 @@ def preprocess_nodes(helper, TP):
         numpy_helper.from_array(np.array(3.0, np.float32), "hi3"),
         numpy_helper.from_array(np.array(-5.0, np.float32), "lo5"),
         numpy_helper.from_array(np.array(5.0, np.float32), "hi5"),
+        numpy_helper.from_array(np.array(-20.0, np.float32), "lo20"),
+        numpy_helper.from_array(np.array(20.0, np.float32), "hi20"),
+        numpy_helper.from_array(np.array(0.25, np.float32), "quarter"),
         numpy_helper.from_array(np.array([1, 1], np.int64), "split_sizes"),
     ]
     nodes = [
         helper.make_node("Split", ["maps", "split_sizes"], ["e", "m"], axis=1),
         helper.make_node("Mul", ["e", "m"], ["A"]),
     ]
-    _residual(helper, nodes, "e", "A", "m", "m", 9, 3, "f1")
+    _residual(helper, nodes, "e", "A", "m", "m", 9, 3, "f1n")
+    # The same residual over a wider range (+-20 cm, scaled by 1/4): a panel's 1-2.5 cm step
+    # and a reveal's or a wall end's step of many centimetres look alike once clipped to 3 cm.
+    _residual(helper, nodes, "e", "A", "m", "m", 9, 20, "f1w_")
+    nodes += [
+        helper.make_node("Mul", ["f1w_", "quarter"], ["f1w"]),
+        helper.make_node("Concat", ["f1n", "f1w"], ["f1"], axis=1),
+    ]
     nodes += [
         helper.make_node("AveragePool", ["A"], ["A4"], kernel_shape=[4, 4], strides=[4, 4]),
         helper.make_node("AveragePool", ["m"], ["M4"], kernel_shape=[4, 4], strides=[4, 4]),
@@ -102,11 +116,13 @@ def preprocess_nodes(helper, TP):
     ]
     _residual(helper, nodes, "e4", "A4", "M4", "M4", 9, 5, "f9")
     _residual(helper, nodes, "e4", "A4", "M4", "M4", 31, 5, "f31")
-    nodes.append(helper.make_node("Concat", ["f9", "f31", "M4"], ["s4"], axis=1))
+    _residual(helper, nodes, "e4", "A4", "M4", "M4", 9, 20, "f9w_")
+    nodes.append(helper.make_node("Mul", ["f9w_", "quarter"], ["f9w"]))
+    nodes.append(helper.make_node("Concat", ["f9", "f31", "f9w", "M4"], ["s4"], axis=1))
     return nodes, inits
 
 
-def build_onnx(params=None, preprocess_only=False, temperature=1.0):
+def build_onnx(params=None, preprocess_only=False, temperature=1.0, bg_bias=0.0):
     import onnx
     from onnx import TensorProto as TP, helper, numpy_helper
 
@@ -114,14 +130,17 @@ def build_onnx(params=None, preprocess_only=False, temperature=1.0):
     inp = helper.make_tensor_value_info("maps", TP.FLOAT, ["N", 2, "H", "W"])
     if preprocess_only:
         outs = [
-            helper.make_tensor_value_info("f1", TP.FLOAT, ["N", 1, "H", "W"]),
-            helper.make_tensor_value_info("s4", TP.FLOAT, ["N", 3, "H4", "W4"]),
+            helper.make_tensor_value_info("f1", TP.FLOAT, ["N", 2, "H", "W"]),
+            helper.make_tensor_value_info("s4", TP.FLOAT, ["N", 4, "H4", "W4"]),
         ]
     else:
         for k in sorted(params):
             v = np.asarray(params[k], np.float32)
             if k in ("wo", "bo"):
                 v = (v * np.float32(temperature)).astype(np.float32)
+            if k == "bo":
+                v = v.copy()
+                v[0] += np.float32(bg_bias)
             inits.append(numpy_helper.from_array(v, k))
         nodes += [
             helper.make_node("Concat", ["f1", "m"], ["x0"], axis=1),
@@ -211,7 +230,7 @@ def components(mask):
     return out
 
 
-def detections(scores, width, height, threshold=0.5, min_cells=2):
+def detections(scores, width, height, threshold=0.5, min_cells=MIN_CELLS):
     """The contract's post-processing of one map's scores [4, Hs, Ws]: list of
     (class, confidence, [x, y, w, h]) with the box clipped to width x height pixels."""
     stride = STRIDE

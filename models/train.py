@@ -24,6 +24,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -155,8 +156,10 @@ def simulate(eds, ifc, storey, tag, defects, seed, step, stations):
     os.makedirs(d, exist_ok=True)
     ply, truth = os.path.join(d, "scan.ply"), os.path.join(d, "truth.json")
     dfile = os.path.join(d, "defects.toml")
-    text = toml_defects(defects)
-    if not (cached(truth) and open(dfile).read() == text):
+    for _ in range(len(defects) + 1):
+        text = toml_defects(defects)
+        if cached(truth) and open(dfile).read() == text:
+            break
         with open(dfile, "w") as f:
             f.write(text)
         cmd = [eds, "inspect", "simulate", "--ifc", ifc, "--out", ply, "--truth", truth,
@@ -165,9 +168,16 @@ def simulate(eds, ifc, storey, tag, defects, seed, step, stations):
             cmd += ["--station", ",".join(f"{v:.4f}" for v in s)]
         if storey:
             cmd += ["--storey", storey]
-        r = run(cmd)
-        if r.returncode != 0:
-            raise RuntimeError(r.stderr)
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode == 0:
+            break
+        # A vertical rebar group drawn on a point of a wall's top face: the simulator refuses
+        # its direction (normal to that face); the group takes the face's default direction.
+        m = re.search(r"defect (\d+) \(.*gives no in-face direction", r.stderr)
+        if not m or "direction" not in defects[int(m.group(1))]:
+            raise RuntimeError(f"{' '.join(cmd)}: exit {r.returncode}\n{r.stderr}")
+        defects = [dict(x) for x in defects]
+        del defects[int(m.group(1))]["direction"]
     pts, st = maps.read_ply(ply)
     with open(truth) as f:
         t = json.load(f)
@@ -257,6 +267,23 @@ def targets(shape, keep, drop):
             continue
         m = maps.polygon_mask([p[0] for p in hull], [p[1] for p in hull], (hs, ws), net.STRIDE)
         wt[m & (y == 0)] = 0.0
+    return y, wt
+
+
+def panel_ring(y, wt, r):
+    """`misalignment` targets as the step edge only: the cells of a panel region within `r`
+    cells of its outline stay labelled, its interior is not trained (a panel's interior is a
+    flat wall like any other; only its edge tells it apart). Components of the ring still
+    span the panel, so their boxes are the panel's."""
+    if r <= 0:
+        return y, wt
+    m = y == 2
+    inner = m.copy()
+    for dr in range(-r, r + 1):
+        for dc in range(-r, r + 1):
+            inner &= np.roll(np.roll(m, dr, 0), dc, 1)
+    wt = wt.copy()
+    wt[inner] = 0.0
     return y, wt
 
 
@@ -462,9 +489,10 @@ def cached_maps(args, which):
     return samples
 
 
-def preprocess(samples, pp):
+def preprocess(samples, pp, ring=0):
     f1s, ms, s4s, ys, wts = [], [], [], [], []
     for x, _, y, wt, _ in samples:
+        y, wt = panel_ring(y, wt, ring)
         f1, s4 = pp.run(None, {"maps": x[None]})
         f1s.append(f1[0].astype(np.float16))
         ms.append(x[1:2].astype(np.float16))
@@ -497,6 +525,18 @@ def train(args, data):
         logits = net.jax_forward(p, f1, m, s4)
         lp = jax.nn.log_softmax(logits, axis=1)
         nll = -jnp.take_along_axis(lp, y[:, None], axis=1)[:, 0]
+        if args.loss == "balanced":
+            # Class-balanced: the mean loss of each class present in the batch, averaged over
+            # the classes (a defect's few cells weigh as much as the background's many).
+            per, present = [], []
+            for c in range(4):
+                wc = wt * (y == c)
+                n = jnp.sum(wc)
+                per.append(jnp.sum(nll * wc) / jnp.maximum(n, 1.0))
+                present.append((n > 0).astype(jnp.float32))
+            per = jnp.stack(per)
+            present = jnp.stack(present) * jnp.asarray([args.bg_weight, 1.0, 1.0, 1.0])
+            return jnp.sum(per * present) / jnp.maximum(jnp.sum(present), 1.0)
         w = wt * cw[y]
         return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0)
 
@@ -622,22 +662,29 @@ def main():
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--eds", default=shutil.which("eds") or "eds")
     ap.add_argument("--ifc-dir", default="/work/shared/data/ifc")
-    ap.add_argument("--train-scenes", type=int, default=16)
+    ap.add_argument("--train-scenes", type=int, default=32)
     ap.add_argument("--test-scenes", type=int, default=4)
     ap.add_argument("--step", type=float, default=0.1, help="simulator angular step, degrees")
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--crop", type=int, default=64, help="training crop, cells of 4 px")
-    ap.add_argument("--fg-crops", type=float, default=0.7,
+    ap.add_argument("--fg-crops", type=float, default=0.6,
                     help="share of crops centred on a defect cell")
     ap.add_argument("--random-views", type=int, default=10, help="per training scene")
     ap.add_argument("--aimed-views", type=int, default=4,
                     help="per training scene, aimed at reveals and wall ends")
     ap.add_argument("--maps-only", action="store_true", help="build the map caches and stop")
     ap.add_argument("--scenes", default="", help="LO:HI, with --maps-only: only these scenes")
-    ap.add_argument("--temperatures", default="1,1.5,2,3")
+    ap.add_argument("--temperatures", default="1,1.5")
+    ap.add_argument("--bg-biases", default="0,1,2,3,4,5,6")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--max-class-weight", type=float, default=2.0)
+    ap.add_argument("--loss", choices=["balanced", "weighted"], default="balanced",
+                    help="per-class mean cross-entropy averaged over classes, or cell weights")
+    ap.add_argument("--panel-ring", type=int, default=0,
+                    help="misalignment trained on the cells within this many of the outline")
+    ap.add_argument("--bg-weight", type=float, default=8.0,
+                    help="with --loss balanced: the background class's weight in the average")
     ap.add_argument("--out", default=os.path.join(HERE, "detect.onnx"))
     args = ap.parse_args()
     os.makedirs(DATA, exist_ok=True)
@@ -648,19 +695,24 @@ def main():
         return
     pp = net.session(net.build_onnx(preprocess_only=True).SerializeToString(), threads=2)
     print(f"training on {len(tr)} maps ({sum(len(s[1]) for s in tr)} boxes)", flush=True)
-    params = train(args, preprocess(tr, pp))
-    # Temperature: the argmax is unchanged, the margin over the fixed 0.5 threshold grows;
-    # chosen on training maps (mean F1 over the classes), never on the held-out maps.
+    params = train(args, preprocess(tr, pp, args.panel_ring))
+    # Calibration of the exported logits, chosen on training maps (mean F1 over the classes),
+    # never on the held-out maps: a temperature T (same argmax, larger margin over the fixed
+    # 0.5 threshold) and a background bias b added to the background logit (logit
+    # adjustment: the class-balanced loss trains as if defects were as common as background;
+    # b restores a prior closer to the real one).
     best = None
     for T in [float(v) for v in args.temperatures.split(",")]:
-        r_, _ = evaluate(net.session(net.build_onnx(params, temperature=T).SerializeToString(),
-                                     threads=2), tr[1::3])
-        f = float(np.mean([v["f1"] for v in r_.values()]))
-        print(f"  temperature {T}: training-map mean F1 {f:.3f} {r_}", flush=True)
-        if best is None or f > best[0] + 1e-9:
-            best = (f, T)
-    temperature = best[1]
-    model = net.build_onnx(params, temperature=temperature)
+        for b in [float(v) for v in args.bg_biases.split(",")]:
+            r_, _ = evaluate(net.session(net.build_onnx(params, temperature=T, bg_bias=b)
+                                         .SerializeToString(), threads=2), tr[1::3])
+            f = float(np.mean([v["f1"] for v in r_.values()]))
+            print(f"  temperature {T}, background bias {b}: training-map mean F1 {f:.3f} "
+                  f"{ {k: v['f1'] for k, v in r_.items()} }", flush=True)
+            if best is None or f > best[0] + 1e-9:
+                best = (f, T, b)
+    _, temperature, bg_bias = best
+    model = net.build_onnx(params, temperature=temperature, bg_bias=bg_bias)
     blob = model.SerializeToString()
     with open(args.out, "wb") as f:
         f.write(blob)
@@ -680,7 +732,7 @@ def main():
     }
     out = {"sha256": sha, "bytes": len(blob), "held_out": res, "train_subset": res_tr,
            "latency_ms_640x480_1thread": {"median": round(med, 1), "max": round(worst, 1)},
-           "counts": counts, "seed": args.seed, "temperature": temperature, "minutes": round((time.time() - t0) / 60, 1)}
+           "counts": counts, "seed": args.seed, "temperature": temperature, "background_bias": bg_bias, "minutes": round((time.time() - t0) / 60, 1)}
     with open(os.path.join(HERE, "metrics.json"), "w") as f:
         json.dump(out, f, indent=1)
     with open(os.path.join(DATA, "heldout_detections.json"), "w") as f:

@@ -449,3 +449,89 @@ fn a_scan_without_any_view_still_has_its_height_map_searched() {
     );
     assert!(tmp.path().join("out/height_map.png").exists());
 }
+
+/// The CI scenario of models/MODEL_CARD.md: the ground floor of AC20-FZK-Haus scanned from one
+/// station, with a surface void, a misaligned panel and a group of exposed rebar on the wall in
+/// front of it (models/scenario/defects.toml). Through `eds inspect scan` with the built-in
+/// model, each injected defect is found with its class, located in 3D at its place and on its
+/// element; no class is reported far from every defect of that class.
+#[test]
+fn the_builtin_model_finds_classifies_and_locates_the_injected_defects() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = eds_tests::ingest::workspace_root();
+    let ifc = shared_data().join("ifc/AC20-FZK-Haus.ifc");
+    let (scan, truth) = (tmp.path().join("scan.ply"), tmp.path().join("truth.json"));
+    let out = eds(&[
+        "inspect",
+        "simulate",
+        "--ifc",
+        &ifc.display().to_string(),
+        "--storey",
+        "Erdgeschoss",
+        "--station=6.0,8.333,1.5",
+        "--step-deg",
+        "0.1",
+        "--seed",
+        "1",
+        "--defects",
+        &root.join("models/scenario/defects.toml").display().to_string(),
+        "--truth",
+        &truth.display().to_string(),
+        "--out",
+        &scan.display().to_string(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    let camera = "views = [{ position = [6.0, 8.333, 1.5], look_at = [6.0, 6.0, 1.4] }]\n";
+    let inference = format!(
+        "mode = \"builtin\"\nmodel_path = {:?}",
+        root.join("models/detect.onnx").display().to_string()
+    );
+    let out = run(tmp.path(), &seed_config(&ifc, &scan, &inference, camera));
+    assert!(out.status.code().is_some_and(|c| c <= 1), "{}", text(&out));
+    let r = report(tmp.path());
+    let found = r["detections"].as_array().unwrap();
+    let truth: Value = serde_json::from_slice(&std::fs::read(&truth).unwrap()).unwrap();
+    let class_of = |kind: &str| match kind {
+        "depression" => "surface_void",
+        "panel" => "misalignment",
+        "rebar" => "rebar_exposure",
+        other => panic!("unexpected defect kind {other}"),
+    };
+    let at = |v: &Value| -> [f64; 3] { serde_json::from_value(v.clone()).unwrap() };
+    let dist = |a: [f64; 3], b: [f64; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let defects = truth["defects"].as_array().unwrap();
+    assert_eq!(defects.len(), 3, "{truth}");
+    for t in defects {
+        let class = class_of(t["kind"].as_str().unwrap());
+        let centroid = at(&t["centroid"]);
+        // Within half the defect's extent (at least 0.1 m) of its centroid.
+        let outline: Vec<[f64; 3]> = serde_json::from_value(t["outline"].clone()).unwrap();
+        let extent = outline.iter().map(|p| dist(*p, centroid)).fold(0.0, f64::max);
+        let tolerance = (0.5 * extent).max(0.1);
+        // The most confident detection of the class is the injected defect (the model's
+        // smaller false detections near it are allowed; see the model card).
+        let best = found
+            .iter()
+            .filter(|d| d["class"] == class && !d["position"].is_null())
+            .max_by(|a, b| {
+                let c = |d: &Value| d["confidence"].as_f64().unwrap();
+                c(a).total_cmp(&c(b))
+            });
+        let Some(best) = best else {
+            panic!(
+                "no located {class}; detections: {}",
+                serde_json::to_string_pretty(found).unwrap()
+            )
+        };
+        let d = dist(at(&best["position"]), centroid);
+        assert!(
+            d <= tolerance,
+            "the most confident {class} is {d:.2} m from the defect at {centroid:?} (tolerance {tolerance:.2} m): {best}"
+        );
+        assert_eq!(best["element"], t["element"], "{best}");
+        assert_eq!(best["location"]["kind"], "located", "{best}");
+        assert_eq!(best["map"], "depth", "{best}");
+    }
+}

@@ -35,8 +35,8 @@ fn open() -> BuiltinBackend {
 
 /// A 100×70 view of a wall 2 m away with: a raised patch (1.95 m) on pixels x 16..40,
 /// y 8..24; a depressed one (2.05 m) on x 64..88, y 40..56; a raised one crossing the
-/// right and bottom edges (x 88..100, y 56..70: cut by the padding); a raised single cell
-/// (x 40..48, y 48..56: dropped, < 2 cells); a hole (no data) on x 0..16, y 40..70.
+/// right and bottom edges (x 80..100, y 56..70: cut by the padding); a raised single cell
+/// (x 40..48, y 48..56: dropped, < 4 cells); a hole (no data) on x 0..16, y 40..70.
 fn wall() -> DepthMap {
     let (w, h) = (100u32, 70u32);
     let mut depth = vec![2.0f32; (w * h) as usize];
@@ -44,7 +44,7 @@ fn wall() -> DepthMap {
         for u in 0..w {
             let d = &mut depth[(v * w + u) as usize];
             let raised = ((16..40).contains(&u) && (8..24).contains(&v))
-                || ((88..100).contains(&u) && (56..70).contains(&v))
+                || ((80..100).contains(&u) && (56..70).contains(&v))
                 || ((40..48).contains(&u) && (48..56).contains(&v));
             if raised {
                 *d = 1.95;
@@ -62,7 +62,7 @@ fn wall() -> DepthMap {
     }
 }
 
-/// A 40×24 floor at 0 with a 3 cm bump on cells x 8..24, y 8..16 and empty cells
+/// A 40×24 floor at 0 with a 5 cm bump on cells x 8..24, y 8..24 and empty cells
 /// on x 32..40.
 fn floor() -> HeightMap {
     let (w, h) = (40u32, 24u32);
@@ -70,8 +70,8 @@ fn floor() -> HeightMap {
     for v in 0..h {
         for u in 0..w {
             let z = &mut max_z[(v * w + u) as usize];
-            if (8..24).contains(&u) && (8..16).contains(&v) {
-                *z = 0.03;
+            if (8..24).contains(&u) && (8..24).contains(&v) {
+                *z = 0.05;
             } else if u >= 32 {
                 *z = f32::NAN;
             }
@@ -124,7 +124,7 @@ fn finds_the_patches_on_a_depth_map() {
         vec![
             ("surface_void".to_string(), [64.0, 40.0, 24.0, 16.0]),
             ("rebar_exposure".to_string(), [16.0, 8.0, 24.0, 16.0]),
-            ("rebar_exposure".to_string(), [88.0, 56.0, 12.0, 14.0]),
+            ("rebar_exposure".to_string(), [80.0, 56.0, 20.0, 14.0]),
         ],
         "{dets:?}"
     );
@@ -154,7 +154,7 @@ fn height_map_detections_are_marked() {
     assert!(boxes(&dets, MapKind::Depth).is_empty(), "{dets:?}");
     assert_eq!(
         boxes(&dets, MapKind::Height),
-        vec![("rebar_exposure".to_string(), [8.0, 8.0, 16.0, 8.0])],
+        vec![("rebar_exposure".to_string(), [8.0, 8.0, 16.0, 16.0])],
         "{dets:?}"
     );
 }

@@ -16,7 +16,7 @@ use super::{Detection, MapKind, CLASSES};
 pub const CHANNELS: usize = 1 + CLASSES.len();
 
 /// The smallest component kept, cells.
-pub const MIN_CELLS: usize = 2;
+pub const MIN_CELLS: usize = 4;
 
 /// The default per-cell probability threshold.
 pub const DEFAULT_THRESHOLD: f32 = 0.5;
@@ -194,8 +194,12 @@ mod tests {
 
     #[test]
     fn one_component_box_and_mean_confidence() {
-        // rebar_exposure on cells (1,2), (1,3), (2,3): box cols 2..3, rows 1..2.
-        let d = grid(4, 6, &[(3, 1, 2, 0.9), (3, 1, 3, 0.7), (3, 2, 3, 0.8)]);
+        // rebar_exposure on cells (1,2), (1,3), (2,3), (2,2): box cols 2..3, rows 1..2.
+        let d = grid(
+            4,
+            6,
+            &[(3, 1, 2, 0.9), (3, 1, 3, 0.7), (3, 2, 3, 0.8), (3, 2, 2, 0.8)],
+        );
         let dets = run(4, 6, &d, 8, 48, 32);
         assert_eq!(dets.len(), 1);
         let b = &dets[0];
@@ -207,31 +211,24 @@ mod tests {
 
     #[test]
     fn diagonal_cells_are_connected() {
-        let d = grid(3, 3, &[(1, 0, 0, 0.9), (1, 1, 1, 0.9), (1, 2, 2, 0.9)]);
-        let dets = run(3, 3, &d, 4, 12, 12);
+        let cells: Vec<_> = (0..4).map(|i| (1, i, i, 0.9)).collect();
+        let dets = run(4, 4, &grid(4, 4, &cells), 4, 16, 16);
         assert_eq!(dets.len(), 1);
         assert_eq!(
             (dets[0].x, dets[0].y, dets[0].w, dets[0].h),
-            (0.0, 0.0, 12.0, 12.0)
+            (0.0, 0.0, 16.0, 16.0)
         );
         assert_eq!(dets[0].class.as_deref(), Some("surface_void"));
     }
 
     #[test]
-    fn single_cells_dropped_and_classes_separate() {
-        // A lone void cell; a misalignment pair next to a void pair (not merged).
-        let d = grid(
-            4,
-            6,
-            &[
-                (1, 0, 0, 0.9),
-                (2, 2, 0, 0.6),
-                (2, 2, 1, 0.6),
-                (1, 2, 2, 0.6),
-                (1, 2, 3, 0.6),
-            ],
-        );
-        let dets = run(4, 6, &d, 8, 48, 32);
+    fn small_components_dropped_and_classes_separate() {
+        // A lone void cell and a 3-cell void (both under MIN_CELLS); a misalignment run of 4
+        // next to a void run of 4 (not merged).
+        let mut cells = vec![(1, 0, 0, 0.9), (1, 0, 5, 0.9), (1, 0, 6, 0.9), (1, 0, 7, 0.9)];
+        cells.extend((0..4).map(|q| (2, 2, q, 0.6)));
+        cells.extend((4..8).map(|q| (1, 2, q, 0.6)));
+        let dets = run(4, 8, &grid(4, 8, &cells), 8, 64, 32);
         let got: Vec<_> = dets
             .iter()
             .map(|d| (d.class.clone().unwrap(), d.x, d.w))
@@ -239,8 +236,8 @@ mod tests {
         assert_eq!(
             got,
             vec![
-                ("surface_void".to_string(), 16.0, 16.0),
-                ("misalignment".to_string(), 0.0, 16.0)
+                ("surface_void".to_string(), 32.0, 32.0),
+                ("misalignment".to_string(), 0.0, 32.0)
             ]
         );
     }
@@ -248,23 +245,24 @@ mod tests {
     #[test]
     fn threshold_and_argmax() {
         // p = 0.45 (the argmax, the rest spread) is below the threshold: nothing.
-        let (rows, cols) = (1, 2);
-        let mut d = grid(rows, cols, &[(3, 0, 0, 0.45), (3, 0, 1, 0.45)]);
-        for q in 0..2 {
+        let (rows, cols) = (1, 4);
+        let cells: Vec<_> = (0..cols).map(|q| (3, 0, q, 0.45)).collect();
+        let mut d = grid(rows, cols, &cells);
+        for q in 0..cols {
             d[q] = 0.3; // background
-            d[2 + q] = 0.25; // surface_void
+            d[cols + q] = 0.25; // surface_void
         }
-        assert!(run(rows, cols, &d, 8, 16, 8).is_empty());
+        assert!(run(rows, cols, &d, 8, 32, 8).is_empty());
         // Exactly at the threshold: taken.
-        for q in 0..2 {
-            d[6 + q] = 0.5;
+        for q in 0..cols {
+            d[3 * cols + q] = 0.5;
             d[q] = 0.25;
         }
-        assert_eq!(run(rows, cols, &d, 8, 16, 8).len(), 1);
+        assert_eq!(run(rows, cols, &d, 8, 32, 8).len(), 1);
         // A tie with the background goes to the background.
         d[0] = 0.5;
-        d[2] = 0.0;
-        assert!(run(rows, cols, &d, 8, 16, 8).is_empty());
+        d[cols] = 0.0;
+        assert!(run(rows, cols, &d, 8, 32, 8).is_empty());
     }
 
     #[test]
