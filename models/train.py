@@ -12,7 +12,9 @@
    (jittered yaw / pitch / distance) and random views; height maps over floor defects.
    Labels: the box of each defect's projected outline, clipped, dropped when mostly occluded
    or under 4 px.
-3. Training (JAX on CPU, fixed seed, float32), export to ONNX (models/net.py), evaluation on
+3. Training (JAX on CPU, fixed seed, float32; class-balanced cross-entropy), calibration of the
+   exported logits (temperature, background bias) on training maps, export to ONNX
+   (models/net.py), evaluation on
    the held-out maps with the contract's post-processing at IoU 0.5; prints the SHA-256 of
    detect.onnx and writes models/metrics.json.
 
@@ -518,8 +520,9 @@ def train(args, data):
     cw = np.sqrt(counts[0] / np.maximum(counts, 1.0))
     cw[0] = 1.0
     cw = jnp.asarray(np.minimum(cw, args.max_class_weight), jnp.float32)
-    print(f"  cell counts {counts.astype(int).tolist()}, class weights "
-          f"{np.round(np.asarray(cw), 2).tolist()}")
+    print(f"  cell counts {counts.astype(int).tolist()}" + (
+        f", class weights {np.round(np.asarray(cw), 2).tolist()}" if args.loss == "weighted"
+        else f", class-balanced loss, background weight {args.bg_weight}"))
 
     def loss_fn(p, f1, m, s4, y, wt):
         logits = net.jax_forward(p, f1, m, s4)
