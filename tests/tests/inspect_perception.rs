@@ -1,7 +1,8 @@
 //! `eds inspect scan` with the perception step (`[camera]`, `[inference]`), through the CLI:
 //! the seed's example configuration runs; HTTP inference against a local server implementing
 //! the seed's contract locates, attributes and writes its detections; every failure of the
-//! endpoint and every bad perception setting is exit 2 naming what was wrong, nothing written.
+//! endpoint and every bad perception setting is exit 2 naming what was wrong, nothing written;
+//! the built-in model finds, classifies and locates the defects injected into a simulated scan.
 
 use std::io::{Read, Write};
 use std::net::TcpListener;
@@ -453,8 +454,8 @@ fn a_scan_without_any_view_still_has_its_height_map_searched() {
 /// The CI scenario of models/MODEL_CARD.md: the ground floor of AC20-FZK-Haus scanned from one
 /// station, with a surface void, a misaligned panel and a group of exposed rebar on the wall in
 /// front of it (models/scenario/defects.toml). Through `eds inspect scan` with the built-in
-/// model, each injected defect is found with its class, located in 3D at its place and on its
-/// element; no class is reported far from every defect of that class.
+/// model, the most confident detection of each class is the injected defect of that class,
+/// located in 3D at its place and on its element.
 #[test]
 fn the_builtin_model_finds_classifies_and_locates_the_injected_defects() {
     let tmp = tempfile::tempdir().unwrap();
@@ -474,7 +475,10 @@ fn the_builtin_model_finds_classifies_and_locates_the_injected_defects() {
         "--seed",
         "1",
         "--defects",
-        &root.join("models/scenario/defects.toml").display().to_string(),
+        &root
+            .join("models/scenario/defects.toml")
+            .display()
+            .to_string(),
         "--truth",
         &truth.display().to_string(),
         "--out",
@@ -508,7 +512,10 @@ fn the_builtin_model_finds_classifies_and_locates_the_injected_defects() {
         let centroid = at(&t["centroid"]);
         // Within half the defect's extent (at least 0.1 m) of its centroid.
         let outline: Vec<[f64; 3]> = serde_json::from_value(t["outline"].clone()).unwrap();
-        let extent = outline.iter().map(|p| dist(*p, centroid)).fold(0.0, f64::max);
+        let extent = outline
+            .iter()
+            .map(|p| dist(*p, centroid))
+            .fold(0.0, f64::max);
         let tolerance = (0.5 * extent).max(0.1);
         // The most confident detection of the class is the injected defect (the model's
         // smaller false detections near it are allowed; see the model card).

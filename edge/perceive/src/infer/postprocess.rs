@@ -198,7 +198,12 @@ mod tests {
         let d = grid(
             4,
             6,
-            &[(3, 1, 2, 0.9), (3, 1, 3, 0.7), (3, 2, 3, 0.8), (3, 2, 2, 0.8)],
+            &[
+                (3, 1, 2, 0.9),
+                (3, 1, 3, 0.7),
+                (3, 2, 3, 0.8),
+                (3, 2, 2, 0.8),
+            ],
         );
         let dets = run(4, 6, &d, 8, 48, 32);
         assert_eq!(dets.len(), 1);
@@ -225,7 +230,12 @@ mod tests {
     fn small_components_dropped_and_classes_separate() {
         // A lone void cell and a 3-cell void (both under MIN_CELLS); a misalignment run of 4
         // next to a void run of 4 (not merged).
-        let mut cells = vec![(1, 0, 0, 0.9), (1, 0, 5, 0.9), (1, 0, 6, 0.9), (1, 0, 7, 0.9)];
+        let mut cells = vec![
+            (1, 0, 0, 0.9),
+            (1, 0, 5, 0.9),
+            (1, 0, 6, 0.9),
+            (1, 0, 7, 0.9),
+        ];
         cells.extend((0..4).map(|q| (2, 2, q, 0.6)));
         cells.extend((4..8).map(|q| (1, 2, q, 0.6)));
         let dets = run(4, 8, &grid(4, 8, &cells), 8, 64, 32);
