@@ -17,6 +17,7 @@
 
 pub mod ack;
 pub mod api;
+pub mod aws_http;
 pub mod bench;
 pub mod blobs;
 pub mod config;

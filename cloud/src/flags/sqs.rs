@@ -33,6 +33,7 @@ impl SqsSink {
     pub async fn new(config: &SqsConfig) -> SqsSink {
         let shared = aws_config::defaults(BehaviorVersion::latest())
             .region(Region::new(config.region.clone()))
+            .http_client(crate::aws_http::https_client())
             .load()
             .await;
         let mut builder = aws_sdk_sqs::config::Builder::from(&shared).timeout_config(

@@ -189,6 +189,7 @@ impl S3Store {
         }
         let mut loader = aws_config::defaults(BehaviorVersion::latest())
             .region(Region::new(cfg.region.clone()))
+            .http_client(crate::aws_http::https_client())
             .timeout_config(
                 // Bounded: a request that never completes would hold a device's state (and
                 // with it every request of that device) forever.
