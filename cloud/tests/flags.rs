@@ -89,6 +89,7 @@ fn sqs_client(endpoint: &str) -> aws_sdk_sqs::Client {
         .behavior_version(aws_sdk_sqs::config::BehaviorVersion::latest())
         .region(aws_sdk_sqs::config::Region::new("us-east-1"))
         .endpoint_url(endpoint)
+        .http_client(eds_cloud::aws_http::https_client())
         .credentials_provider(aws_sdk_sqs::config::Credentials::new(
             "testing", "testing", None, None, "static",
         ))

@@ -128,7 +128,8 @@ pub fn s3_config(bucket: &str) -> S3Config {
 pub async fn raw_s3_client(cfg: &S3Config) -> aws_sdk_s3::Client {
     services();
     let mut loader = aws_config::defaults(aws_config::BehaviorVersion::latest())
-        .region(aws_config::Region::new(cfg.region.clone()));
+        .region(aws_config::Region::new(cfg.region.clone()))
+        .http_client(eds_cloud::aws_http::https_client());
     if let Some(endpoint) = &cfg.endpoint {
         loader = loader.endpoint_url(endpoint);
     }
