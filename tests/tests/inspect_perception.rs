@@ -386,6 +386,18 @@ fn the_builtin_model_runs_through_onnx_runtime_end_to_end() {
     assert!(out.status.code().is_some_and(|c| c <= 1), "{}", text(&out));
     let r = report(tmp.path());
     assert_eq!(r["perception"]["backend"], "builtin", "{}", r["perception"]);
+    // 0.25° steps from 6 m land points ≈ 2 px apart: sparser than the model's training maps,
+    // and the report says so instead of silently finding nothing.
+    assert!(
+        r["perception"]["views"][0]["fill"].as_f64().unwrap() < 0.5,
+        "{}",
+        r["perception"]["views"][0]
+    );
+    assert!(
+        r["warnings"].to_string().contains("sparse_view"),
+        "{}",
+        r["warnings"]
+    );
     assert!(
         r["perception"]["views"][0]["valid_pixels"]
             .as_u64()
@@ -493,6 +505,11 @@ fn the_builtin_model_finds_classifies_and_locates_the_injected_defects() {
     let out = run(tmp.path(), &seed_config(&ifc, &scan, &inference, camera));
     assert!(out.status.code().is_some_and(|c| c <= 1), "{}", text(&out));
     let r = report(tmp.path());
+    assert!(
+        !r["warnings"].to_string().contains("sparse_view"),
+        "{}",
+        r["warnings"]
+    );
     let found = r["detections"].as_array().unwrap();
     let truth: Value = serde_json::from_slice(&std::fs::read(&truth).unwrap()).unwrap();
     let class_of = |kind: &str| match kind {

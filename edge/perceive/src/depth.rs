@@ -85,6 +85,36 @@ impl DepthMap {
         self.depth.iter().filter(|d| !d.is_nan()).count()
     }
 
+    /// How densely the surfaces the map sees are sampled: the valid pixels over all the pixels
+    /// of the `cell` × `cell` blocks that hold at least one (1.0 when every pixel of a covered
+    /// block has a point; about 1 / s² when points land s pixels apart). 0 for an empty map.
+    pub fn fill_in_footprint(&self, cell: u32) -> f64 {
+        let (w, h, c) = (
+            self.width as usize,
+            self.height as usize,
+            cell.max(1) as usize,
+        );
+        let (bw, bh) = (w.div_ceil(c), h.div_ceil(c));
+        let mut counts = vec![0u32; bw * bh];
+        for (i, d) in self.depth.iter().enumerate() {
+            if !d.is_nan() {
+                counts[(i / w) / c * bw + (i % w) / c] += 1;
+            }
+        }
+        let mut footprint = 0usize;
+        for by in 0..bh {
+            for bx in 0..bw {
+                if counts[by * bw + bx] > 0 {
+                    footprint += (c.min(w - bx * c)) * (c.min(h - by * c));
+                }
+            }
+        }
+        if footprint == 0 {
+            return 0.0;
+        }
+        counts.iter().map(|&n| n as usize).sum::<usize>() as f64 / footprint as f64
+    }
+
     /// Share of pixels without data, in [0, 1] (the seed's L1 monitor).
     pub fn nan_fraction(&self) -> f64 {
         if self.depth.is_empty() {
@@ -307,6 +337,26 @@ pub fn fuse(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fill_in_footprint_measures_sampling_not_coverage() {
+        // A 10 × 9 map: the left 8 columns sampled every second pixel both ways, the rest
+        // empty; blocks of 4 px: the footprint is the 8 × 9 px under the sampled blocks.
+        let (w, h) = (10u32, 9u32);
+        let mut m = DepthMap::empty(w, h);
+        for v in (0..h).step_by(2) {
+            for u in (0..8).step_by(2) {
+                m.depth[(v * w + u) as usize] = 2.0;
+            }
+        }
+        assert_eq!(m.valid_count(), 20);
+        assert!((m.fill_in_footprint(4) - 20.0 / 72.0).abs() < 1e-12);
+        // Dense: every pixel of a covered block.
+        let mut d = DepthMap::empty(8, 8);
+        d.depth[..32].fill(1.0);
+        assert_eq!(d.fill_in_footprint(4), 1.0);
+        assert_eq!(DepthMap::empty(8, 8).fill_in_footprint(4), 0.0);
+    }
 
     #[test]
     fn counts_add_up() {

@@ -21,6 +21,12 @@ use eds_inspect::report::Detected;
 use glam::DVec3;
 use serde_json::{json, Value};
 
+/// Blocks of this many pixels define where a depth map "sees the scan" for its fill.
+const FILL_CELL_PX: u32 = 4;
+/// Below this fill the built-in model is outside what it was trained on (models/MODEL_CARD.md,
+/// "Limits": depth maps of about one point per pixel) and the view is reported `sparse_view`.
+const MIN_FILL: f64 = 0.5;
+
 /// Where a view's pose comes from.
 #[derive(Debug, Clone)]
 pub enum ViewSpec {
@@ -259,6 +265,21 @@ impl Perception for Step {
                 continue;
             };
             let (depth, stats) = project_to_depth_map(input.points, &self.intrinsics, &pose);
+            let fill = depth.fill_in_footprint(FILL_CELL_PX);
+            if self.backend.name() == "builtin" && depth.valid_count() > 0 && fill < MIN_FILL {
+                out.warnings.push((
+                    "sparse_view",
+                    format!(
+                        "perception: view {n}: only {:.0} % of the pixels where the scan is seen \
+                         hold a point (the built-in model was trained on maps of about one \
+                         point per pixel, ≥ {:.0} %): its detections on this view are \
+                         unreliable and defects are likely missed; scan denser or move the \
+                         view closer",
+                        100.0 * fill,
+                        100.0 * MIN_FILL
+                    ),
+                ));
+            }
             // The height map's defects are the scan's, not a view's: looked for once.
             let found = self
                 .backend
@@ -280,6 +301,7 @@ impl Perception for Step {
                 "pose_lookup": view.lookup,
                 "projection": serde_json::to_value(stats).unwrap_or(Value::Null),
                 "valid_pixels": depth.valid_count(),
+                "fill": (fill * 1000.0).round() / 1000.0,
                 "depth_map": if self.write_maps { Value::from(name) } else { Value::Null },
             }));
             for det in found {
