@@ -432,14 +432,21 @@ pub fn run(cfg: &InspectConfig) -> Result<Outcome, InspectError> {
     run_with(cfg, None)
 }
 
-/// One inspection end to end, with the perception step when given.
-pub fn run_with(
-    cfg: &InspectConfig,
-    perception: Option<&dyn Perception>,
-) -> Result<Outcome, InspectError> {
-    let t_all = Instant::now();
-    let mut timings = Timings::default();
+/// The reference of an inspection, loaded and indexed once ([`prepare`]): `eds inspect scan`
+/// uses it for one scan, a mission (`eds mission run`) for every sweep of the route.
+#[derive(Debug)]
+pub struct Prepared {
+    /// The design model and the selection (required in IFC mode).
+    pub design: Option<Design>,
+    /// The whole model's triangles, indexed.
+    pub design_index: Option<DesignIndex>,
+    /// The baseline cloud, indexed (baseline mode).
+    pub baseline_index: Option<BaselineIndex>,
+}
 
+/// Loads and indexes what `cfg` compares scans against: the IFC design (parse, mesh, filter,
+/// BVH) and, in baseline mode, the baseline cloud. Records `load_model_s` and `index_s`.
+pub fn prepare(cfg: &InspectConfig, timings: &mut Timings) -> Result<Prepared, InspectError> {
     let t = Instant::now();
     let design = match (&cfg.reference, &cfg.ifc_path) {
         (_, Some(p)) => Some(load_design_with(p, &cfg.filter, &cfg.ifc_options)?),
@@ -453,22 +460,9 @@ pub fn run_with(
     timings.load_model_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let ScanData {
-        mut points,
-        stations: header_stations,
-        stats: scan_stats,
-    } = read_scan(&cfg.scan_path)?;
-    if points.is_empty() {
-        return Err(InspectError::Input(format!(
-            "{}: the scan holds no point with finite coordinates ({} NaN, {} infinite dropped)",
-            cfg.scan_path.display(),
-            scan_stats.skipped_nan,
-            scan_stats.skipped_infinite
-        )));
-    }
-    let mut warnings = Vec::new();
-    let baseline_points = match &cfg.reference {
-        Reference::Baseline { path, .. } => {
+    let design_index = design.as_ref().map(|d| DesignIndex::build(&d.full));
+    let baseline_index = match &cfg.reference {
+        Reference::Baseline { options, path } => {
             let b = read_points(path)?;
             if b.is_empty() {
                 return Err(InspectError::Input(format!(
@@ -476,36 +470,133 @@ pub fn run_with(
                     path.display()
                 )));
             }
-            Some(b)
+            Some(
+                BaselineIndex::try_build(&b, options.clone())
+                    .map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?,
+            )
         }
         Reference::Ifc => None,
     };
-    let scan_blake3 = file_blake3(&cfg.scan_path)?;
-    timings.read_scan_s = t.elapsed().as_secs_f64();
+    timings.index_s = t.elapsed().as_secs_f64();
+    Ok(Prepared {
+        design,
+        design_index,
+        baseline_index,
+    })
+}
+
+/// Which scan is inspected, for messages and the report's metadata.
+#[derive(Debug, Clone)]
+pub struct ScanLabel {
+    /// Path or name shown in messages.
+    pub path: PathBuf,
+    /// BLAKE3 of the scan's bytes, lowercase hex.
+    pub blake3: String,
+}
+
+/// One inspection's results before anything is written.
+#[derive(Debug)]
+pub struct Inspected {
+    /// The report.
+    pub report: Report,
+    /// Per-point results (the selection's element indices).
+    pub results: Vec<PointResult>,
+    /// Maps and other files from the perception step, name and bytes.
+    pub extra_files: Vec<(String, Vec<u8>)>,
+    /// Points of the scan (finite).
+    pub scan_points: u64,
+    /// Points with no design surface within the attribution distance.
+    pub unattributed: u64,
+    /// Points nearest an element outside the selection.
+    pub outside_selection: u64,
+    /// The registration's transform (scan frame → design frame).
+    pub transform: Transform,
+}
+
+/// One inspection end to end, with the perception step when given.
+pub fn run_with(
+    cfg: &InspectConfig,
+    perception: Option<&dyn Perception>,
+) -> Result<Outcome, InspectError> {
+    let t_all = Instant::now();
+    let mut timings = Timings::default();
+    let prepared = prepare(cfg, &mut timings)?;
 
     let t = Instant::now();
-    let design_index = design.as_ref().map(|d| DesignIndex::build(&d.full));
-    let baseline_index = match (&cfg.reference, baseline_points) {
-        (Reference::Baseline { options, path }, Some(b)) => Some(
-            BaselineIndex::try_build(&b, options.clone())
-                .map_err(|e| InspectError::Input(format!("{}: {e}", path.display())))?,
-        ),
-        _ => None,
+    let scan = read_scan(&cfg.scan_path)?;
+    let label = ScanLabel {
+        path: cfg.scan_path.clone(),
+        blake3: file_blake3(&cfg.scan_path)?,
     };
-    timings.index_s = t.elapsed().as_secs_f64();
+    timings.read_scan_s = t.elapsed().as_secs_f64();
+
+    let ins = inspect(cfg, &prepared, scan, &label, perception, &mut timings)?;
+    let empty = Model::default();
+    let m = prepared.design.as_ref().map_or(&empty, |d| &d.selected);
+    let t = Instant::now();
+    let mut written = write_outputs(cfg, m, &ins.results, &ins.report)?;
+    for (name, bytes) in &ins.extra_files {
+        written.push(write_atomic(&cfg.output.dir, name, bytes)?);
+    }
+    timings.write_s = t.elapsed().as_secs_f64();
+    timings.total_s = t_all.elapsed().as_secs_f64();
+
+    Ok(Outcome {
+        report: ins.report,
+        written,
+        timings,
+        scan_points: ins.scan_points,
+        unattributed: ins.unattributed,
+        outside_selection: ins.outside_selection,
+        elements: m.elements.len(),
+        triangles: prepared
+            .design_index
+            .as_ref()
+            .map_or(0, |d| d.triangle_count()),
+    })
+}
+
+/// Inspects one scan already in memory against a [`Prepared`] reference: registration,
+/// per-point deviation (or change detection), the report, visibility, perception. Writes
+/// nothing. Records `registration_s`, `deviation_s`, `report_s` and `perception_s`.
+pub fn inspect(
+    cfg: &InspectConfig,
+    prepared: &Prepared,
+    scan: ScanData,
+    label: &ScanLabel,
+    perception: Option<&dyn Perception>,
+    timings: &mut Timings,
+) -> Result<Inspected, InspectError> {
+    let ScanData {
+        mut points,
+        stations: header_stations,
+        stats: scan_stats,
+    } = scan;
+    if points.is_empty() {
+        return Err(InspectError::Input(format!(
+            "{}: the scan holds no point with finite coordinates ({} NaN, {} infinite dropped)",
+            label.path.display(),
+            scan_stats.skipped_nan,
+            scan_stats.skipped_infinite
+        )));
+    }
+    let design = prepared.design.as_ref();
+    let design_index = prepared.design_index.as_ref();
+    let baseline_index = prepared.baseline_index.as_ref();
+    let mut warnings = Vec::new();
 
     let t = Instant::now();
     let ifc_mode = cfg.reference == Reference::Ifc;
     // ICP registers to the reference: the baseline cloud in baseline mode, else the design.
-    let target: Option<&dyn SurfaceQuery> = match baseline_index.as_ref() {
+    let target: Option<&dyn SurfaceQuery> = match baseline_index {
         Some(b) => Some(b),
-        None => design_index.as_ref().map(|d| d as &dyn SurfaceQuery),
+        None => design_index.map(|d| d as &dyn SurfaceQuery),
     };
     let (registration, transform) = register_scan(
         cfg,
         &mut points,
         target,
-        design.as_ref().filter(|_| ifc_mode).map(|d| &d.full),
+        design.filter(|_| ifc_mode).map(|d| &d.full),
         &mut warnings,
     )?;
     let stations: Vec<V3> = if cfg.stations.is_empty() {
@@ -519,14 +610,14 @@ pub fn run_with(
     timings.registration_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let (mut results, mut detection) = match (&cfg.reference, baseline_index.as_ref()) {
+    let (mut results, mut detection) = match (&cfg.reference, baseline_index) {
         (Reference::Baseline { path, .. }, Some(b)) => {
-            let (r, d) = compare_baseline(cfg, path, &points, design_index.as_ref(), b)?;
+            let (r, d) = compare_baseline(cfg, path, &points, design_index, b)?;
             (r, Some(d))
         }
-        _ => (deviations(cfg, &points, design_index.as_ref()), None),
+        _ => (deviations(cfg, &points, design_index), None),
     };
-    if let Some(d) = design.as_ref() {
+    if let Some(d) = design {
         let near = results.iter().filter(|r| r.element.is_some()).count() as u64;
         let finding = frame::check_near_share(
             near,
@@ -540,7 +631,7 @@ pub fn run_with(
     // Baseline mode leaves out the points it could not compare (too few neighbours).
     let not_compared = (points.len() - results.len()) as u64;
     let mut outside_selection = 0u64;
-    if let Some(d) = design.as_ref() {
+    if let Some(d) = design {
         // Full-model element indices → the selection's; points on unselected elements drop out.
         for r in &mut results {
             if let Some(e) = r.element {
@@ -564,7 +655,7 @@ pub fn run_with(
 
     let t = Instant::now();
     let empty = Model::default();
-    let m = design.as_ref().map_or(&empty, |d| &d.selected);
+    let m = design.map_or(&empty, |d| &d.selected);
     let mut report = report::build(m, &results, &cfg.report);
     report.registration = registration;
     let dropped = scan_stats.skipped_nan + scan_stats.skipped_infinite;
@@ -582,14 +673,14 @@ pub fn run_with(
             code: "points_dropped",
             message: format!(
                 "{}: {dropped} of {} points dropped for a non-finite coordinate ({} NaN, {} infinite)",
-                file_name(&cfg.scan_path),
+                file_name(&label.path),
                 points.len() as u64 + dropped,
                 scan_stats.skipped_nan,
                 scan_stats.skipped_infinite
             ),
         });
     }
-    if let Some(d) = design.as_ref().filter(|d| !d.selected.unmeshed.is_empty()) {
+    if let Some(d) = design.filter(|d| !d.selected.unmeshed.is_empty()) {
         report.not_meshed = d.selected.unmeshed.clone();
         warnings.push(Warning {
             code: "elements_not_meshed",
@@ -608,7 +699,7 @@ pub fn run_with(
             report.clusters.len(),
         ));
     }
-    if let (Some(index), Some(d)) = (design_index.as_ref(), design.as_ref()) {
+    if let (Some(index), Some(d)) = (design_index, design) {
         visibility::mark_missing(
             &mut report,
             index,
@@ -628,11 +719,10 @@ pub fn run_with(
             .map(|p| file_name(p))
             .unwrap_or_default(),
         ifc_blake3: design
-            .as_ref()
             .map(|d| d.full.file_blake3.clone())
             .unwrap_or_default(),
-        scan_file: file_name(&cfg.scan_path),
-        scan_blake3,
+        scan_file: file_name(&label.path),
+        scan_blake3: label.blake3.clone(),
         software_version: cfg.software_version.clone(),
         mode: match cfg.reference {
             Reference::Ifc => "ifc".to_string(),
@@ -653,7 +743,7 @@ pub fn run_with(
             })
             .map_err(InspectError::Inference)?;
         let nearest = |q: V3| -> Option<(String, f64)> {
-            let (index, d) = (design_index.as_ref()?, design.as_ref()?);
+            let (index, d) = (design_index?, design?);
             let c = index.closest(q, cfg.attribution_max_m)?;
             let e = d.to_selected[c.element as usize]?;
             Some((m.elements[e as usize].global_id.clone(), c.signed_m.abs()))
@@ -680,23 +770,14 @@ pub fn run_with(
         timings.perception_s = t.elapsed().as_secs_f64();
     }
 
-    let t = Instant::now();
-    let mut written = write_outputs(cfg, m, &results, &report)?;
-    for (name, bytes) in &extra_files {
-        written.push(write_atomic(&cfg.output.dir, name, bytes)?);
-    }
-    timings.write_s = t.elapsed().as_secs_f64();
-    timings.total_s = t_all.elapsed().as_secs_f64();
-
-    Ok(Outcome {
+    Ok(Inspected {
         report,
-        written,
-        timings,
+        results,
+        extra_files,
         scan_points: points.len() as u64,
         unattributed,
         outside_selection,
-        elements: m.elements.len(),
-        triangles: design_index.as_ref().map_or(0, |d| d.triangle_count()),
+        transform,
     })
 }
 
@@ -916,7 +997,7 @@ fn file_name(p: &Path) -> String {
 }
 
 /// Writes `bytes` to `dir/name` through a temporary file and a rename.
-fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<PathBuf, InspectError> {
+pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<PathBuf, InspectError> {
     let path = dir.join(name);
     let tmp = dir.join(format!(".{name}.tmp"));
     let err = |e: std::io::Error| InspectError::Output(format!("{}: {e}", path.display()));
@@ -985,7 +1066,9 @@ fn points_detections(report: &Report) -> Vec<PointsDetection<'_>> {
         .collect()
 }
 
-fn write_outputs(
+/// Writes `report.json`, `points.json` and the images `cfg.output` asks for into its directory
+/// (each through a temporary file and a rename); returns the paths in order.
+pub fn write_outputs(
     cfg: &InspectConfig,
     model: &Model,
     results: &[PointResult],
