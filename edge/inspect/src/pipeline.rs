@@ -442,6 +442,24 @@ pub struct Prepared {
     pub design_index: Option<DesignIndex>,
     /// The baseline cloud, indexed (baseline mode).
     pub baseline_index: Option<BaselineIndex>,
+    /// The selection's coverage cells, built once ([`prepare_coverage`]) for reports of many
+    /// scans; `None`: each report builds its own.
+    pub coverage: Option<std::sync::Mutex<report::CoverageGrid>>,
+}
+
+/// Builds the coverage grid of the selection once, for a [`Prepared`] reference that will
+/// inspect many scans (a mission's sweeps).
+pub fn prepare_coverage(cfg: &InspectConfig, prepared: &mut Prepared) -> Result<(), InspectError> {
+    if let Some(d) = &prepared.design {
+        let grid = report::CoverageGrid::build(
+            &d.selected,
+            cfg.report.coverage_cell_m,
+            cfg.report.coverage_radius_m,
+        )
+        .map_err(|e| InspectError::Input(e.to_string()))?;
+        prepared.coverage = Some(std::sync::Mutex::new(grid));
+    }
+    Ok(())
 }
 
 /// Loads and indexes what `cfg` compares scans against: the IFC design (parse, mesh, filter,
@@ -482,6 +500,7 @@ pub fn prepare(cfg: &InspectConfig, timings: &mut Timings) -> Result<Prepared, I
         design,
         design_index,
         baseline_index,
+        coverage: None,
     })
 }
 
@@ -656,7 +675,14 @@ pub fn inspect(
     let t = Instant::now();
     let empty = Model::default();
     let m = design.map_or(&empty, |d| &d.selected);
-    let mut report = report::build(m, &results, &cfg.report);
+    let mut report = match &prepared.coverage {
+        Some(grid) => {
+            let grid = grid.lock().unwrap_or_else(|e| e.into_inner());
+            report::try_build_on(m, &results, &cfg.report, &grid)
+                .map_err(|e| InspectError::Input(e.to_string()))?
+        }
+        None => report::build(m, &results, &cfg.report),
+    };
     report.registration = registration;
     let dropped = scan_stats.skipped_nan + scan_stats.skipped_infinite;
     report.points = Some(PointAccounting {

@@ -99,7 +99,7 @@ pub struct SimulateArgs {
     seed: u64,
 }
 
-fn parse_v3(s: &str) -> Result<[f64; 3], String> {
+pub(super) fn parse_v3(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
         .split(',')
         .map(|t| t.trim().parse::<f64>().map_err(|e| format!("{s:?}: {e}")))
@@ -250,10 +250,19 @@ fn positive(v: Option<f64>, key: &str, file: &Path) -> Result<Option<f64>> {
 
 /// An inspection configuration read: the pipeline's settings, notes for stderr, the
 /// perception step (`None` with `[inference] mode = "off"`).
-type ReadConfig = (InspectConfig, Vec<String>, Option<eds_perceive::step::Step>);
+pub(super) type ReadConfig = (InspectConfig, Vec<String>, Option<eds_perceive::step::Step>);
 
 /// Reads and checks an inspection configuration; relative paths are resolved against its folder.
 fn read_config(path: &Path, out: Option<PathBuf>) -> Result<ReadConfig> {
+    read_config_for(path, out, true)
+}
+
+/// [`read_config`]; `need_scan` false for a mission, whose sweeps come from its source.
+pub(super) fn read_config_for(
+    path: &Path,
+    out: Option<PathBuf>,
+    need_scan: bool,
+) -> Result<ReadConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
     let f: ConfigFile = toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     let base = path.parent().unwrap_or(Path::new("."));
@@ -266,11 +275,18 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<ReadConfig> {
     };
     let mut notes = Vec::new();
 
-    let scan_path = f
-        .scan_path
-        .as_deref()
-        .map(rel)
-        .ok_or_else(|| anyhow!("{}: scan_path is missing", path.display()))?;
+    let scan_path = match (f.scan_path.as_deref(), need_scan) {
+        (Some(p), true) => rel(p),
+        (None, true) => bail!("{}: scan_path is missing", path.display()),
+        (Some(_), false) => bail!(
+            "{}: scan_path: a mission's sweeps come from its [source], not from the inspection configuration",
+            path.display()
+        ),
+        (None, false) => PathBuf::new(),
+    };
+    if !need_scan && f.registration.control_points.is_some() {
+        bail!("{}: [registration] control_points: each sweep of a mission carries its pose (refine it with icp = true)", path.display());
+    }
     let ifc_path = f.ifc_path.as_deref().map(rel);
     let reference = match f.reference.mode.as_deref().unwrap_or("ifc") {
         "ifc" => {
@@ -495,7 +511,7 @@ fn read_config(path: &Path, out: Option<PathBuf>) -> Result<ReadConfig> {
 }
 
 /// Current UTC time as RFC 3339 (seconds).
-fn now_rfc3339() -> String {
+pub(super) fn now_rfc3339() -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
@@ -805,7 +821,7 @@ struct DefectEntry {
     direction: Option<[f64; 3]>,
 }
 
-fn read_defects(path: &Path) -> Result<Vec<Defect>> {
+pub(super) fn read_defects(path: &Path) -> Result<Vec<Defect>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
     let f: DefectsFile = toml::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     f.defect

@@ -16,6 +16,8 @@ mod bench;
 mod inspect;
 mod json;
 mod ledger;
+mod mission;
+mod mission_sim;
 mod perception;
 mod push;
 mod sync;
@@ -60,9 +62,10 @@ enum Command {
     /// Link-aware uplink: flags first, then records, reports, heatmaps, bulk, shaped to the
     /// link (exit 1 refused, 2 could not run). `eds sync status` prints the last state.
     Sync(sync::SyncArgs),
-    /// Simulated missions for tests and demos.
+    /// Robot missions: `eds mission run --config mission.toml` (live sweeps → inspection →
+    /// signed records → automatic flags), `eds mission simulate`, `eds mission synthetic`.
     #[command(subcommand)]
-    Mission(sync::MissionCommand),
+    Mission(mission::MissionCommand),
     /// Scan-vs-BIM inspection: `eds inspect scan --config FILE`, `eds inspect simulate`.
     #[command(subcommand)]
     Inspect(inspect::InspectCommand),
@@ -76,7 +79,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench(cmd) => bench::run(cmd),
         Command::Push(a) => push::run(a),
         Command::Sync(a) => sync::run(a),
-        Command::Mission(cmd) => sync::run_mission(cmd),
+        Command::Mission(cmd) => mission::run(cmd),
         Command::Inspect(cmd) => inspect::run(cmd),
     }
 }

@@ -1,5 +1,5 @@
 //! `eds sync`: the link-aware uplink (edge/src/uplink), `eds sync status`, `eds sync
-//! profiles`; and `eds mission record`, the offline mission recorder the uplink tests use.
+//! profiles`.
 //!
 //! Exit codes of `eds sync`: 0 synced (everything, or everything the current link carries —
 //! the summary says what is held); 1 the cloud refused something retrying cannot fix
@@ -14,12 +14,10 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use eds_edge::mission::{self, MissionSpec};
 use eds_edge::uplink::engine::{AckMode, Engine, LedgerAccess, SyncEvent, SyncOptions};
 use eds_edge::uplink::link_state::LinkSource;
 use eds_edge::uplink::profile::Profiles;
 use eds_edge::uplink::status::SyncState;
-use eds_proto::record::DeviceId;
 use serde_json::json;
 
 use super::{EXIT_ERROR, EXIT_INVALID};
@@ -145,13 +143,13 @@ fn load_profiles(path: Option<&PathBuf>) -> Result<Profiles> {
 /// `eds sync --config FILE`.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-struct SyncFile {
-    url: Option<String>,
-    db: Option<PathBuf>,
-    key: Option<PathBuf>,
-    link: Option<String>,
-    link_file: Option<PathBuf>,
-    link_url: Option<String>,
+pub(super) struct SyncFile {
+    pub(super) url: Option<String>,
+    pub(super) db: Option<PathBuf>,
+    pub(super) key: Option<PathBuf>,
+    pub(super) link: Option<String>,
+    pub(super) link_file: Option<PathBuf>,
+    pub(super) link_url: Option<String>,
     workers: Option<u32>,
     batch_records: Option<u32>,
     acks: Option<Acks>,
@@ -162,7 +160,7 @@ struct SyncFile {
 }
 
 fn sync(a: SyncRunArgs) -> Result<ExitCode> {
-    let file: SyncFile = match &a.config {
+    let mut file: SyncFile = match &a.config {
         None => SyncFile::default(),
         Some(p) => {
             let text = std::fs::read_to_string(p)
@@ -171,53 +169,33 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
         }
     };
     let db =
-        a.db.or(file.db)
+        a.db.clone()
+            .or(file.db.take())
             .context("--db (or `db` in --config) is required")?;
-    let url = a
-        .url
-        .or(file.url)
-        .context("--url (or `url` in --config) is required")?;
-    // A link given on the command line replaces the config's, whichever form each uses.
-    let cli_link = (a.link, a.link_file, a.link_url);
-    let link = match if cli_link == (None, None, None) {
-        (file.link, file.link_file, file.link_url)
-    } else {
-        cli_link
-    } {
-        (Some(n), _, _) => LinkSource::Fixed(n),
-        (_, Some(f), _) => LinkSource::File(f),
-        (_, _, Some(u)) => LinkSource::Endpoint(u),
-        _ => LinkSource::Fixed("ethernet".into()),
-    };
-    let mut options = SyncOptions::new(url, link);
-    options.profiles = load_profiles(a.profiles.as_ref())?;
-    if !file.profiles.is_empty() {
-        let what = a
-            .config
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_default();
-        options
-            .profiles
-            .apply_tables(file.profiles)
-            .with_context(|| format!("profiles in the sync config {what}"))?;
+    // Flags override the file; a link given on the command line replaces the config's,
+    // whichever form each uses.
+    if let Some(u) = a.url.clone() {
+        file.url = Some(u);
     }
-    if let Some(k) = a.key.as_ref().or(file.key.as_ref()) {
-        options.key = Some(eds_shared::keys::read_secret_key(k)?);
+    if (&a.link, &a.link_file, &a.link_url) != (&None, &None, &None) {
+        (file.link, file.link_file, file.link_url) =
+            (a.link.clone(), a.link_file.clone(), a.link_url.clone());
     }
-    let mut pinned = a.cloud_pubkeys.clone();
-    pinned.extend(file.cloud_pubkeys.iter().cloned());
-    options.trusted_cloud_keys = super::push::parse_cloud_keys(&pinned)?;
+    if a.key.is_some() {
+        file.key = a.key.clone();
+    }
+    file.cloud_pubkeys.extend(a.cloud_pubkeys.iter().cloned());
+    file.workers = a.workers.or(file.workers);
+    file.batch_records = a.batch_records.or(file.batch_records);
+    file.acks = a.acks.or(file.acks);
+    let what = a
+        .config
+        .as_ref()
+        .map(|p| format!("the sync config {}", p.display()))
+        .unwrap_or_else(|| "the command line".into());
+    let mut options = sync_options(file, a.profiles.as_ref(), &what)?;
     options.watch = a.watch;
-    options.workers = a.workers.or(file.workers).unwrap_or(2).clamp(2, 64) as usize;
-    options.max_batch_records =
-        a.batch_records.or(file.batch_records).unwrap_or(500).max(1) as usize;
     options.give_up_after = Duration::from_secs(a.give_up_after_s);
-    options.acks = match a.acks.or(file.acks).unwrap_or(Acks::Auto) {
-        Acks::Auto => AckMode::Auto,
-        Acks::Json => AckMode::Json,
-        Acks::Compact => AckMode::Compact,
-    };
     options.progress_every = Duration::from_secs_f64(a.progress_s.max(0.05));
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -273,7 +251,45 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
     }
 }
 
-fn print_event(e: &SyncEvent) {
+/// The uplink's options from an `eds sync --config` table (also `[sync]` of mission.toml);
+/// `what` names where it came from in errors.
+pub(super) fn sync_options(
+    file: SyncFile,
+    profiles: Option<&PathBuf>,
+    what: &str,
+) -> Result<SyncOptions> {
+    let url = file
+        .url
+        .with_context(|| format!("{what}: `url` (--url) is required"))?;
+    let link = match (file.link, file.link_file, file.link_url) {
+        (Some(n), _, _) => LinkSource::Fixed(n),
+        (_, Some(f), _) => LinkSource::File(f),
+        (_, _, Some(u)) => LinkSource::Endpoint(u),
+        _ => LinkSource::Fixed("ethernet".into()),
+    };
+    let mut options = SyncOptions::new(url, link);
+    options.profiles = load_profiles(profiles)?;
+    if !file.profiles.is_empty() {
+        options
+            .profiles
+            .apply_tables(file.profiles)
+            .with_context(|| format!("profiles in {what}"))?;
+    }
+    if let Some(k) = file.key.as_ref() {
+        options.key = Some(eds_shared::keys::read_secret_key(k)?);
+    }
+    options.trusted_cloud_keys = super::push::parse_cloud_keys(&file.cloud_pubkeys)?;
+    options.workers = file.workers.unwrap_or(2).clamp(2, 64) as usize;
+    options.max_batch_records = file.batch_records.unwrap_or(500).max(1) as usize;
+    options.acks = match file.acks.unwrap_or(Acks::Auto) {
+        Acks::Auto => AckMode::Auto,
+        Acks::Json => AckMode::Json,
+        Acks::Compact => AckMode::Compact,
+    };
+    Ok(options)
+}
+
+pub(super) fn print_event(e: &SyncEvent) {
     match e {
         SyncEvent::Link(r) => outln!("link: {}", r.describe()),
         SyncEvent::Start {
@@ -393,83 +409,5 @@ fn list_profiles(path: Option<PathBuf>, as_json: bool) -> Result<ExitCode> {
             ))
         );
     }
-    Ok(ExitCode::SUCCESS)
-}
-
-/// `eds mission record`: a time-compressed mission recorded offline (for tests and demos).
-#[derive(Debug, Subcommand)]
-pub enum MissionCommand {
-    /// Record a simulated mission into a ledger: sweeps, flags and multi-MB reports, with
-    /// mission timestamps, as fast as the disk allows.
-    Record {
-        /// Ledger directory (created if missing).
-        #[arg(long)]
-        db: PathBuf,
-        /// Device secret key.
-        #[arg(long)]
-        key: PathBuf,
-        /// Device id.
-        #[arg(long)]
-        device_id: String,
-        /// Mission length in hours.
-        #[arg(long, default_value_t = 4.0)]
-        hours: f64,
-        /// Seconds between sweeps.
-        #[arg(long, default_value_t = 2)]
-        sweep_every_s: u64,
-        /// Seconds between flags (0: none).
-        #[arg(long, default_value_t = 900)]
-        flag_every_s: u64,
-        /// Number of reports.
-        #[arg(long, default_value_t = 3)]
-        reports: u32,
-        /// Bytes of each report's scan (bulk) blob.
-        #[arg(long, default_value_t = 3_000_000)]
-        scan_bytes: usize,
-        /// Bytes of each report's heatmap PNG.
-        #[arg(long, default_value_t = 400_000)]
-        heatmap_bytes: usize,
-        /// Bytes of each report's JSON.
-        #[arg(long, default_value_t = 40_000)]
-        report_json_bytes: usize,
-        /// Content seed.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-    },
-}
-
-pub fn run_mission(cmd: MissionCommand) -> Result<ExitCode> {
-    let MissionCommand::Record {
-        db,
-        key,
-        device_id,
-        hours,
-        sweep_every_s,
-        flag_every_s,
-        reports,
-        scan_bytes,
-        heatmap_bytes,
-        report_json_bytes,
-        seed,
-    } = cmd;
-    anyhow::ensure!(
-        hours.is_finite() && hours > 0.0 && hours <= 24.0 * 30.0,
-        "--hours must be in (0, 720]"
-    );
-    let key = eds_shared::keys::read_secret_key(&key)?;
-    let device = DeviceId::new(&device_id).map_err(|e| anyhow::anyhow!("--device-id: {e}"))?;
-    let spec = MissionSpec {
-        duration_s: (hours * 3600.0).round() as u64,
-        sweep_every_s,
-        flag_every_s,
-        reports,
-        report_json_bytes,
-        heatmap_bytes,
-        scan_bytes,
-        seed,
-        ..MissionSpec::default()
-    };
-    let summary = mission::record(&db, &key, &device, &spec)?;
-    outln!("{}", serde_json::to_string(&summary)?);
     Ok(ExitCode::SUCCESS)
 }

@@ -340,6 +340,18 @@ impl CoverageGrid {
         self.tris.push(tg);
     }
 
+    /// Elements the grid was built for.
+    pub fn element_count(&self) -> usize {
+        self.element_cells.len()
+    }
+
+    /// Clears every covered flag (the grid reused for another scan).
+    pub fn reset(&self) {
+        for c in &self.covered {
+            c.store(false, Relaxed);
+        }
+    }
+
     /// Cell side used, metres.
     pub fn cell_m(&self) -> f64 {
         self.cell_m

@@ -336,6 +336,28 @@ pub fn try_build_with_coverage(
 ) -> Result<(Report, CoverageGrid), ReportError> {
     error::check_options(opts)?;
     let grid = CoverageGrid::build(model, opts.coverage_cell_m, opts.coverage_radius_m)?;
+    let report = try_build_on(model, results, opts, &grid)?;
+    Ok((report, grid))
+}
+
+/// [`try_build`] on a coverage grid built once for `model` and `opts` (its covered flags are
+/// cleared first): a mission reports every sweep against the same surfaces, and building the
+/// grid is most of a small scan's report time.
+pub fn try_build_on(
+    model: &Model,
+    results: &[PointResult],
+    opts: &ReportOptions,
+    grid: &CoverageGrid,
+) -> Result<Report, ReportError> {
+    error::check_options(opts)?;
+    if grid.element_count() != model.elements.len() {
+        return Err(ReportError::BadOption {
+            name: "coverage grid",
+            value: grid.element_count() as f64,
+            expected: "a grid built for this model (one entry per element)",
+        });
+    }
+    grid.reset();
     error::check_results(model, results)?;
     let ne = model.elements.len();
     let tol: Vec<f64> = model
@@ -477,7 +499,7 @@ pub fn try_build_with_coverage(
         * 1000.0;
     let found = cluster::find(
         model,
-        &grid,
+        grid,
         &counts,
         &cands,
         &spacing,
@@ -576,7 +598,7 @@ pub fn try_build_with_coverage(
         clusters: found.into_iter().map(|f| f.cluster).collect(),
         registration: None,
         metadata: None,
-        warnings: coarsened_warning(&grid, opts),
+        warnings: coarsened_warning(grid, opts),
         points: None,
         not_meshed: Vec::new(),
         coverage_cell_mm: mm(grid.cell_m()),
@@ -586,7 +608,7 @@ pub fn try_build_with_coverage(
         detections: Vec::new(),
         perception: None,
     };
-    Ok((report, grid))
+    Ok(report)
 }
 
 /// The warning for cells coarser than asked ([`MAX_CELLS`]), if they are.

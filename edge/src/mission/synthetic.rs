@@ -1,6 +1,6 @@
-//! A time-compressed robot mission, recorded offline into a ledger: what a 4-hour UC-2 mission
-//! with no connectivity leaves behind, written as fast as the disk allows. Used by the uplink
-//! tests, the uplink benchmark and the demo (`eds mission record`).
+//! The synthetic mission (`eds mission synthetic`, alias `record`): volume for the uplink
+//! tests and benchmark, not inspection (`eds mission run` is the real one). A time-compressed
+//! 4-hour UC-2 mission with no connectivity, written as fast as the disk allows.
 //!
 //! The mission starts with a `mission_start` record and ends with `mission_end`. In between,
 //! one `sweep` record every `sweep_every_s` of mission time (a small JSON payload: pose, point
