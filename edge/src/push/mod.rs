@@ -430,6 +430,20 @@ pub fn obtain_receipt(
     device: &str,
     trusted_cloud_keys: &[VerifyingKey],
 ) -> Result<ReceiptSummary, PushError> {
+    obtain_receipt_within(ledger, client, device, trusted_cloud_keys, u64::MAX)?
+        .ok_or_else(|| PushError::Local("the ledger has no signed checkpoint".into()))
+}
+
+/// [`obtain_receipt`] for a ledger that may grow meanwhile (the uplink beside a recorder):
+/// `None` when the latest checkpoint covers more than the `held` records the cloud is known
+/// to hold — records appended since the caller's snapshot; push them first.
+pub fn obtain_receipt_within(
+    ledger: &Ledger,
+    client: &Client,
+    device: &str,
+    trusted_cloud_keys: &[VerifyingKey],
+    held: u64,
+) -> Result<Option<ReceiptSummary>, PushError> {
     let signed = ledger
         .checkpoint()?
         .ok_or_else(|| PushError::Local("the ledger has no signed checkpoint".into()))?;
@@ -444,6 +458,9 @@ pub fn obtain_receipt(
             "the ledger's checkpoint does not verify with its keys: {e}"
         ))
     })?;
+    if cp.size() > held {
+        return Ok(None);
+    }
     let receipt = client
         .post_checkpoint(device, &signed)
         .map_err(at("submitting the checkpoint"))?;
@@ -462,13 +479,13 @@ pub fn obtain_receipt(
         .receipts()
         .flush()
         .map_err(|e| PushError::Local(format!("flushing the receipt: {e}")))?;
-    Ok(ReceiptSummary {
+    Ok(Some(ReceiptSummary {
         size: cp.size(),
         root: hex::encode(cp.root_hash()),
         bytes: receipt.checkpoint.len(),
         cloud_name: receipt.cloud_name.clone(),
         cloud_public_key: receipt.cloud_public_key.clone(),
-    })
+    }))
 }
 
 /// Makes sure the cloud stores the blob `hash`, sending only what it is missing.

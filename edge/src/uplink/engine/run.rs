@@ -480,16 +480,25 @@ impl Run<'_> {
                 self.snapshot_len_at_receipt = Some(self.ledger_len);
             } else {
                 let device = self.device.clone();
+                let held = self.ledger_len;
                 let r = self.engine.access.with(|l| {
-                    Ok(push::obtain_receipt(
+                    Ok(push::obtain_receipt_within(
                         l,
                         &self.engine.client,
                         &device,
                         &self.engine.options.trusted_cloud_keys,
+                        held,
                     )?)
                 });
                 match r {
-                    Ok(r) => {
+                    // Records were appended since the snapshot (a recorder beside the uplink):
+                    // send them, then take the receipt.
+                    Ok(None) => {
+                        self.refresh_due = true;
+                        self.wait(done_rx, Duration::from_millis(50), events)?;
+                        return Ok(Flow::Continue);
+                    }
+                    Ok(Some(r)) => {
                         self.receipt_size = r.size;
                         self.state.receipt_size = r.size;
                         self.snapshot_len_at_receipt = Some(self.ledger_len);
