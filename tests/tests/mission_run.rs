@@ -652,3 +652,77 @@ fn a_bad_mission_configuration_names_the_file_and_the_key() {
         "{err}"
     );
 }
+
+/// The same rule in `eds inspect scan`: a failing anomaly over twice its tolerance adds a flag
+/// record (ahead of the report); a clean scan adds none.
+#[test]
+fn an_inspection_signed_into_the_ledger_flags_an_anomaly_over_twice_its_tolerance() {
+    let tmp = workdir();
+    let dir = tmp.path();
+    keygen(&dir.join("device.key"));
+    std::fs::write(
+        dir.join("defects.toml"),
+        "[[defect]]\nkind = \"depression\"\nelement = \"3jjW3rL656ex34Gws22EfM\"\ncenter = [5.0, 6.0, 1.0]\narea_m2 = 0.08\ndepth_mm = 35\n",
+    )
+    .unwrap();
+    for (name, defects, want) in [("clean", false, 0usize), ("defect", true, 1)] {
+        let scan = dir.join(format!("{name}.ply"));
+        let mut args = vec![
+            "inspect".to_owned(),
+            "simulate".into(),
+            "--ifc".into(),
+            ifc().display().to_string(),
+            "--storey".into(),
+            "Erdgeschoss".into(),
+            "--station=6.0,8.333,1.5".into(),
+            "--step-deg".into(),
+            "0.3".into(),
+            "--out".into(),
+            scan.display().to_string(),
+        ];
+        if defects {
+            args.push("--defects".into());
+            args.push(dir.join("defects.toml").display().to_string());
+        }
+        let out = Command::new(bin("eds")).args(&args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let cfg = dir.join(format!("{name}.toml"));
+        std::fs::write(
+            &cfg,
+            format!(
+                "ifc_path = {:?}\nscan_path = {:?}\n[filter]\nstoreys = [\"Erdgeschoss\"]\n[output]\ndir = {:?}\n",
+                ifc().display().to_string(),
+                scan.display().to_string(),
+                dir.join(format!("out-{name}")).display().to_string()
+            ),
+        )
+        .unwrap();
+        let db = dir.join(format!("ledger-{name}"));
+        let out = Command::new(bin("eds"))
+            .args(["inspect", "scan", "--json", "-c"])
+            .arg(&cfg)
+            .arg("--ledger")
+            .arg(&db)
+            .arg("--key")
+            .arg(dir.join("device.key"))
+            .args(["--device-id", "site-pc-1"])
+            .output()
+            .unwrap();
+        let v: Value = serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+        let recs = records(&db);
+        let flags: Vec<_> = recs.iter().filter(|r| r.1 == RecordKind::Flag).collect();
+        assert_eq!(flags.len(), want, "{name}: {v}");
+        assert_eq!(v["flag_sequences"].as_array().unwrap().len(), want);
+        assert_eq!(recs.last().unwrap().1, RecordKind::Report);
+        if let Some(f) = flags.first() {
+            assert_eq!(f.2["element"], WALL);
+            assert!(dist(&f.2["location"], &[5.0, 5.99, 1.0]) < 0.2, "{}", f.2);
+            assert!(f.2["deviation_mm"].as_f64().unwrap() > 20.0);
+        }
+    }
+}

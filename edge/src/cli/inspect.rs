@@ -585,8 +585,11 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         .map(|e| e.global_id.as_str())
         .collect();
     let mut record = None;
+    let mut flags = Vec::new();
     if let Some((db, key, device)) = signer {
-        record = Some(sign_report(&db, &key, device, &cfg, &outcome)?);
+        let (seq, f) = sign_report(&db, &key, device, &cfg, &outcome)?;
+        record = Some(seq);
+        flags = f;
     }
     if a.json {
         let v = serde_json::json!({
@@ -610,6 +613,7 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
             "timings": outcome.timings,
             "written": outcome.written,
             "ledger_sequence": record,
+            "flag_sequences": flags,
         });
         outln!("{v}");
     } else {
@@ -718,6 +722,14 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
         if let Some(seq) = record {
             outln!("signed into the ledger as sequence {seq}");
         }
+        if !flags.is_empty() {
+            outln!(
+                "FLAGGED {} anomal{} over twice the tolerance (flag records {:?})",
+                flags.len(),
+                if flags.len() == 1 { "y" } else { "ies" },
+                flags
+            );
+        }
     }
     Ok(if failed.is_empty() && !changed {
         ExitCode::SUCCESS
@@ -726,14 +738,15 @@ fn scan(a: ScanArgs) -> Result<ExitCode> {
     })
 }
 
-/// Appends the report (summary inline, files as blobs) to the ledger; returns its sequence.
+/// Appends the report (summary inline, files as blobs) to the ledger, preceded by a flag
+/// record per anomaly over twice its tolerance; returns the report's sequence and the flags'.
 fn sign_report(
     db: &Path,
     key: &ed25519_dalek::SigningKey,
     device: DeviceId,
     cfg: &InspectConfig,
     outcome: &pipeline::Outcome,
-) -> Result<u64> {
+) -> Result<(u64, Vec<u64>)> {
     let r = &outcome.report;
     let mut entry = Entry::new(RecordKind::Report, device);
     entry.sensor_serial = cfg.sensor_serial.clone();
@@ -788,8 +801,31 @@ fn sign_report(
             });
         }
     }
+    // The seed's rule: an anomaly over 2× its tolerance is flagged at once — a flag record
+    // per failing cluster, ahead of the report in the same group commit.
+    let rule = eds_edge::mission::track::FlagRule::default();
+    let mut entries = Vec::new();
+    for c in eds_edge::mission::track::candidates(r, &rule) {
+        let mut f = Entry::new(RecordKind::Flag, entry.device_id.clone());
+        f.sensor_serial = entry.sensor_serial.clone();
+        f.reference_model = entry.reference_model.clone();
+        f.payload = serde_json::to_vec(&serde_json::json!({
+            "class": c.class, "deviation_mm": c.peak_mm.abs(), "peak_mm": c.peak_mm,
+            "tolerance_mm": c.tolerance_mm, "element": c.element, "area_m2": c.area_m2,
+            "confidence": c.confidence, "scan_blake3": r.metadata.as_ref().map(|m| m.scan_blake3.clone()),
+            "location": {"x_m": c.centroid[0], "y_m": c.centroid[1], "z_m": c.centroid[2]},
+        }))?;
+        entries.push(f);
+    }
+    entries.push(entry);
     let ledger = Ledger::open(db)?;
-    Ok(ledger.append(key, entry)?.sequence)
+    let appended = ledger.append_batch(key, entries)?;
+    let flags: Vec<u64> = appended[..appended.len() - 1]
+        .iter()
+        .map(|a| a.sequence)
+        .collect();
+    let report = appended.last().map(|a| a.sequence).unwrap_or_default();
+    Ok((report, flags))
 }
 
 // ---------------------------------------------------------------- eds inspect simulate
