@@ -35,6 +35,9 @@ use serde_json::json;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// Mission per-sweep latency: a 300 k-point sweep through `eds mission run`'s loop on one
+    /// core (target < 2 s), against the nearest-surface query alone.
+    Mission(super::bench_mission::MissionBenchArgs),
     /// Ledger throughput: fsync, one-flush and batched appends, verification.
     Ledger {
         /// Records for the batched append, verification and raw batch-verify runs.
@@ -61,6 +64,7 @@ pub enum BenchCommand {
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Mission(a) => super::bench_mission::run(a),
         BenchCommand::Ledger {
             records,
             flush_records,

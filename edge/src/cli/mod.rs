@@ -13,6 +13,7 @@ macro_rules! outln {
 pub(crate) mod out;
 
 mod bench;
+mod bench_mission;
 mod inspect;
 mod json;
 mod ledger;
