@@ -726,3 +726,102 @@ fn an_inspection_signed_into_the_ledger_flags_an_anomaly_over_twice_its_toleranc
         }
     }
 }
+
+/// The stream source: a driver pushes framed sweeps over a Unix socket and gets an
+/// acknowledgement per durable record; the mission is SIGKILLed mid-route, restarted, and the
+/// driver resends everything it sent: the recorded sweeps are acknowledged as duplicates, the
+/// rest recorded, nothing twice.
+#[test]
+fn a_streamed_mission_acknowledges_each_sweep_and_takes_a_resend_after_a_kill() {
+    let tmp = workdir();
+    let dir = tmp.path();
+    keygen(&dir.join("device.key"));
+    std::fs::write(dir.join("defects.toml"), DEFECTS).unwrap();
+    let sock = dir.join("sweeps.sock");
+    let mission = write_mission(dir, "fzk-eg-stream", None);
+    let text = std::fs::read_to_string(&mission).unwrap().replace(
+        "dir = \"sweeps\"",
+        &format!("kind = \"stream\"\nlisten = \"unix:{}\"", sock.display()),
+    );
+    std::fs::write(&mission, text).unwrap();
+    let drive = |n: usize| {
+        let mut args: Vec<String> = [
+            "mission",
+            "simulate",
+            "--ifc",
+            ifc().to_str().unwrap(),
+            "--storey",
+            "Erdgeschoss",
+            "--defects",
+            dir.join("defects.toml").to_str().unwrap(),
+            "--sweeps",
+            &n.to_string(),
+            "--malformed",
+            "nan_pose@4",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        for w in &ROUTE[..2] {
+            args.push("--waypoint".into());
+            args.push((*w).into());
+        }
+        args.push("--stream".into());
+        args.push(format!("unix:{}", sock.display()));
+        args
+    };
+
+    let mut run = Run::start(&mission, false);
+    run.wait("the listener", Duration::from_secs(60), |v| {
+        v["event"] == "started"
+    });
+    let mut args = drive(20);
+    args.push("--no-end".into());
+    let driver = Command::new(bin("eds"))
+        .args(&args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    run.sweep_done("sweep-000008", Duration::from_secs(120));
+    Command::new("kill")
+        .args(["-KILL", &run.child.id().to_string()])
+        .status()
+        .unwrap();
+    let _ = run.child.wait();
+    let _ = driver.wait_with_output();
+
+    // Restarted; the driver resends all 20 and ends the route.
+    let run = Run::start(&mission, false);
+    std::thread::sleep(Duration::from_secs(3));
+    let out = Command::new(bin("eds")).args(drive(20)).output().unwrap();
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(said.contains("duplicate"), "{said}");
+    let (code, events) = run.finish(Duration::from_secs(120));
+    assert_eq!(code, 0);
+    assert_eq!(events.last().unwrap()["status"], "complete");
+
+    let recs = records(&dir.join("ledger"));
+    let mut names: Vec<&str> = recs
+        .iter()
+        .filter(|r| r.1 == RecordKind::Sweep)
+        .map(|r| r.2["sweep"].as_str().unwrap())
+        .collect();
+    assert_eq!(names.len(), 20, "{names:?}");
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), 20, "a sweep recorded twice");
+    let refused: Vec<_> = recs
+        .iter()
+        .filter(|r| r.1 == RecordKind::Sweep && r.2["status"] == "refused")
+        .map(|r| r.2["code"].as_str().unwrap())
+        .collect();
+    assert_eq!(refused, ["bad_pose"]);
+    let flags = recs.iter().filter(|r| r.1 == RecordKind::Flag).count();
+    assert_eq!(flags, 1, "the first defect, once");
+}

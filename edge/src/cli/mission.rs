@@ -14,7 +14,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
 use eds_edge::ledger::Ledger;
 use eds_edge::mission::run::{Event, Mission, MissionConfig};
-use eds_edge::mission::source::DirSource;
+use eds_edge::mission::source::{DirSource, SweepSource};
+use eds_edge::mission::stream::{Listen, StreamSource};
 use eds_edge::mission::track::FlagRule;
 use eds_edge::mission::{self, MissionSpec};
 use eds_edge::uplink::engine::{Engine, LedgerAccess, SyncEvent};
@@ -159,9 +160,17 @@ struct MissionSection {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SourceSection {
-    /// `directory` (default).
+    /// `directory` (default) or `stream`.
     kind: Option<String>,
     dir: Option<PathBuf>,
+    /// `127.0.0.1:PORT` or `unix:/path` (kind `stream`).
+    listen: Option<String>,
+}
+
+/// Where the sweeps come from.
+enum SourceSpec {
+    Dir(PathBuf),
+    Stream(Listen),
 }
 
 #[derive(Debug, Deserialize)]
@@ -192,7 +201,7 @@ struct OutputSection {
 /// Everything `eds mission run` needs, read and checked.
 struct Loaded {
     cfg: MissionConfig,
-    source_dir: PathBuf,
+    source: SourceSpec,
     db: PathBuf,
     log: PathBuf,
     sync: Option<SyncFile>,
@@ -220,15 +229,24 @@ fn read_mission(path: &Path) -> Result<Loaded> {
     {
         bail!("{at}: [mission] id = {id:?}: expected 1–64 characters of [A-Za-z0-9._-]");
     }
-    match f.source.kind.as_deref().unwrap_or("directory") {
-        "directory" => {}
-        other => bail!("{at}: [source] kind = {other:?}: expected \"directory\""),
-    }
-    let source_dir = rel(f
-        .source
-        .dir
-        .as_deref()
-        .ok_or_else(|| anyhow!("{at}: [source] dir is missing (kind \"directory\")"))?);
+    let source = match f.source.kind.as_deref().unwrap_or("directory") {
+        "directory" => {
+            SourceSpec::Dir(rel(f.source.dir.as_deref().ok_or_else(|| {
+                anyhow!("{at}: [source] dir is missing (kind \"directory\")")
+            })?))
+        }
+        "stream" => {
+            let l = f
+                .source
+                .listen
+                .as_deref()
+                .ok_or_else(|| anyhow!("{at}: [source] listen is missing (kind \"stream\")"))?;
+            SourceSpec::Stream(
+                Listen::parse(l).map_err(|e| anyhow!("{at}: [source] listen = {e}"))?,
+            )
+        }
+        other => bail!("{at}: [source] kind = {other:?}: expected \"directory\" or \"stream\""),
+    };
     let out_dir = rel(f.output.dir.as_deref().unwrap_or(Path::new("out")));
     let mut rule = FlagRule::default();
     if let Some(x) = f.flags.factor {
@@ -280,7 +298,7 @@ fn read_mission(path: &Path) -> Result<Loaded> {
             key,
             voxel_m: voxel_mm / 1000.0,
         },
-        source_dir,
+        source,
         db: rel(&f.ledger.db),
         log: f
             .output
@@ -346,8 +364,15 @@ fn run_mission(a: RunArgs) -> Result<ExitCode> {
     let ledger = Arc::new(
         Ledger::open(&loaded.db).with_context(|| format!("ledger {}", loaded.db.display()))?,
     );
-    let mut source = DirSource::new(&loaded.source_dir)
-        .map_err(|e| anyhow!("{}: [source] dir: {e}", a.config.display()))?;
+    let mut source: Box<dyn SweepSource> = match &loaded.source {
+        SourceSpec::Dir(d) => Box::new(
+            DirSource::new(d).map_err(|e| anyhow!("{}: [source] dir: {e}", a.config.display()))?,
+        ),
+        SourceSpec::Stream(l) => Box::new(
+            StreamSource::bind(l)
+                .map_err(|e| anyhow!("{}: [source] listen: {e}", a.config.display()))?,
+        ),
+    };
 
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -430,8 +455,12 @@ fn run_mission(a: RunArgs) -> Result<ExitCode> {
                 resumed,
                 sweeps_done,
                 anomalies,
+                source,
                 ..
             } => {
+                if let Some(l) = source["listen"].as_str() {
+                    outln!("listening for sweeps on {l}");
+                }
                 if *resumed {
                     outln!("mission {}: resumed after {sweeps_done} recorded sweeps, {anomalies} anomalies known", cfg.id);
                 } else {
@@ -489,7 +518,7 @@ fn run_mission(a: RunArgs) -> Result<ExitCode> {
             eprint!("\r\x1b[K{recorded} sweeps ({rate:.1}/s), {flags} flags{link}");
         }
     };
-    let outcome = m.run(&mut source, &stop, &mut on);
+    let outcome = m.run(source.as_mut(), &stop, &mut on);
     if live {
         eprintln!();
     }

@@ -24,8 +24,12 @@ pub struct SimulateArgs {
     #[arg(long)]
     ifc: PathBuf,
     /// Directory to write the sweeps into (created; the mission's `[source] dir`).
+    #[arg(long, required_unless_present = "stream", conflicts_with = "stream")]
+    out: Option<PathBuf>,
+    /// Send the sweeps as frames to a mission's stream source instead (`127.0.0.1:PORT` or
+    /// `unix:/path`; docs/formats.md §19.2), and wait for every acknowledgement.
     #[arg(long)]
-    out: PathBuf,
+    stream: Option<String>,
     /// Defects TOML (`[[defect]]` tables, as for `eds inspect simulate`).
     #[arg(long)]
     defects: Option<PathBuf>,
@@ -204,7 +208,19 @@ pub fn simulate(a: SimulateArgs) -> Result<ExitCode> {
         bail!("no route: none of the grid positions is inside the building; give --waypoint x,y,z");
     }
     let stops = route(&design_scene, &stations, a.sweeps.max(1));
-    std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    let mut sink = match (&a.out, &a.stream) {
+        (Some(dir), _) => {
+            std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+            Sink::Dir(dir.clone())
+        }
+        (None, Some(addr)) => {
+            if malformed.iter().any(|(k, _)| k == "truncated") {
+                bail!("--malformed truncated@N: a stream frame cut short is a broken connection, not a sweep (use --out)");
+            }
+            Sink::Stream(StreamSink::connect(addr)?)
+        }
+        (None, None) => bail!("give --out DIR or --stream ADDR"),
+    };
     let t0 = Instant::now();
     let mut realised = Vec::new();
     let mut points_total = 0usize;
@@ -262,20 +278,29 @@ pub fn simulate(a: SimulateArgs) -> Result<ExitCode> {
             // JSON has no NaN: the driver's NaN arrives as null (or a string).
             pose["position"] = serde_json::json!([pos[0], "NaN", pos[2]]);
         }
-        put(
-            &a.out,
-            &format!("{name}.pose.json"),
-            pose.to_string().as_bytes(),
-        )?;
-        let mut ply = Vec::new();
-        {
-            let mut w = BufWriter::new(&mut ply);
-            eds_inspect::scan::write_ply(&mut w, &local)?;
+        match &mut sink {
+            Sink::Dir(dir) => {
+                put(
+                    dir,
+                    &format!("{name}.pose.json"),
+                    pose.to_string().as_bytes(),
+                )?;
+                let mut ply = Vec::new();
+                {
+                    let mut w = BufWriter::new(&mut ply);
+                    eds_inspect::scan::write_ply(&mut w, &local)?;
+                }
+                if bad == Some("truncated") {
+                    ply.truncate(ply.len() / 2);
+                }
+                put(dir, &format!("{name}.ply"), &ply)?;
+            }
+            Sink::Stream(st) => {
+                pose["sweep"] = name.clone().into();
+                pose["count"] = local.len().into();
+                st.send(&eds_edge::mission::stream::encode_frame(&pose, &local))?;
+            }
         }
-        if bad == Some("truncated") {
-            ply.truncate(ply.len() / 2);
-        }
-        put(&a.out, &format!("{name}.ply"), &ply)?;
         if a.rate_hz > 0.0 {
             let due = t0 + Duration::from_secs_f64((i + 1) as f64 / a.rate_hz);
             if let Some(wait) = due.checked_duration_since(Instant::now()) {
@@ -283,9 +308,24 @@ pub fn simulate(a: SimulateArgs) -> Result<ExitCode> {
             }
         }
     }
-    if !a.no_end {
-        put(&a.out, "END", b"")?;
-    }
+    let where_to = match &mut sink {
+        Sink::Dir(dir) => {
+            if !a.no_end {
+                put(dir, "END", b"")?;
+            }
+            dir.display().to_string()
+        }
+        Sink::Stream(st) => {
+            let acks = st.wait_acks(stops.len(), Duration::from_secs(600))?;
+            if !a.no_end {
+                st.send(&eds_edge::mission::stream::encode_frame(
+                    &serde_json::json!({"end": true}),
+                    &[],
+                ))?;
+            }
+            format!("{} ({acks})", a.stream.as_deref().unwrap_or_default())
+        }
+    };
     if let Some(tp) = &a.truth {
         let truth = serde_json::json!({
             "stops": stops.iter().map(|(p, y)| serde_json::json!({"position": p, "yaw_rad": y})).collect::<Vec<_>>(),
@@ -299,12 +339,93 @@ pub fn simulate(a: SimulateArgs) -> Result<ExitCode> {
             .with_context(|| format!("{}", tp.display()))?;
     }
     outln!(
-        "simulated {} sweeps ({} points) along {} route stations in {:.1} s; wrote {}",
+        "simulated {} sweeps ({} points) along {} route stations in {:.1} s; sent to {where_to}",
         stops.len(),
         points_total,
         stations.len(),
         t0.elapsed().as_secs_f64(),
-        a.out.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// Where simulated sweeps go.
+enum Sink {
+    Dir(PathBuf),
+    Stream(StreamSink),
+}
+
+/// A connection to a mission's stream source, with its acknowledgement lines.
+struct StreamSink {
+    w: Box<dyn std::io::Write + Send>,
+    acks: std::sync::mpsc::Receiver<serde_json::Value>,
+}
+
+impl StreamSink {
+    fn connect(addr: &str) -> Result<StreamSink> {
+        use std::io::BufRead;
+        let (w, r): (
+            Box<dyn std::io::Write + Send>,
+            Box<dyn std::io::Read + Send>,
+        ) = match eds_edge::mission::stream::Listen::parse(addr)
+            .map_err(|e| anyhow!("--stream {e}"))?
+        {
+            eds_edge::mission::stream::Listen::Tcp(a) => {
+                let c = std::net::TcpStream::connect(a).with_context(|| format!("--stream {a}"))?;
+                (Box::new(c.try_clone()?), Box::new(c))
+            }
+            #[cfg(unix)]
+            eds_edge::mission::stream::Listen::Unix(p) => {
+                let c = std::os::unix::net::UnixStream::connect(&p)
+                    .with_context(|| format!("--stream unix:{}", p.display()))?;
+                (Box::new(c.try_clone()?), Box::new(c))
+            }
+            #[cfg(not(unix))]
+            eds_edge::mission::stream::Listen::Unix(p) => {
+                bail!("{}: no Unix sockets here", p.display())
+            }
+        };
+        let (tx, acks) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(r).lines() {
+                let Ok(line) = line else { break };
+                let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else {
+                    continue;
+                };
+                if tx.send(v).is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(StreamSink { w, acks })
+    }
+
+    fn send(&mut self, frame: &[u8]) -> Result<()> {
+        self.w.write_all(frame).context("sending a sweep frame")?;
+        self.w.flush().context("sending a sweep frame")
+    }
+
+    /// Waits for `n` acknowledgements; a summary of their statuses.
+    fn wait_acks(&mut self, n: usize, timeout: Duration) -> Result<String> {
+        let deadline = Instant::now() + timeout;
+        let mut by: std::collections::BTreeMap<String, usize> = Default::default();
+        let mut got = 0;
+        while got < n {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let v = self
+                .acks
+                .recv_timeout(left)
+                .map_err(|_| anyhow!("{got} of {n} sweeps acknowledged by the mission"))?;
+            if let Some(e) = v.get("error") {
+                bail!("the mission closed the stream: {e}");
+            }
+            *by.entry(v["status"].as_str().unwrap_or("?").to_owned())
+                .or_default() += 1;
+            got += 1;
+        }
+        Ok(by
+            .iter()
+            .map(|(k, v)| format!("{v} {k}"))
+            .collect::<Vec<_>>()
+            .join(", "))
+    }
 }

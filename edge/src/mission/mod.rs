@@ -13,6 +13,7 @@ pub mod merge;
 pub mod resume;
 pub mod run;
 pub mod source;
+pub mod stream;
 pub mod synthetic;
 pub mod track;
 

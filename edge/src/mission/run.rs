@@ -80,6 +80,8 @@ pub enum Event {
         anomalies: u64,
         /// Sequence of the mission_start record.
         sequence: u64,
+        /// Where the sweeps come from (a stream's bound address).
+        source: Value,
     },
     /// A sweep was recorded.
     Sweep {
@@ -292,6 +294,7 @@ impl<'a> Mission<'a> {
             sweeps_done: self.state.sweeps.len() as u64,
             anomalies: self.state.tracker.anomalies.len() as u64,
             sequence: seq,
+            source: source.describe(),
         });
         let complete = loop {
             if stop.load(Ordering::Relaxed) {
@@ -301,8 +304,15 @@ impl<'a> Mission<'a> {
             match source.next(&done) {
                 Next::Idle => continue,
                 Next::End => break true,
-                Next::Refused(name, r) => self.refuse(&name, &r, 0, on)?,
-                Next::Sweep(s) => self.sweep(*s, on)?,
+                Next::Refused(name, r) => {
+                    let seq = self.refuse(&name, &r, 0, on)?;
+                    source.recorded(&name, seq, "refused");
+                }
+                Next::Sweep(s) => {
+                    let name = s.name.clone();
+                    let (seq, status) = self.sweep(*s, on)?;
+                    source.recorded(&name, seq, status);
+                }
             }
         };
         if complete {
@@ -323,7 +333,7 @@ impl<'a> Mission<'a> {
         r: &Refusal,
         inspect_ms: u64,
         on: &mut dyn FnMut(&Event),
-    ) -> Result<(), MissionError> {
+    ) -> Result<u64, MissionError> {
         let index = self.state.next_index();
         let payload = json!({
             "mission": self.cfg.id, "sweep": name, "index": index,
@@ -352,10 +362,15 @@ impl<'a> Mission<'a> {
             inspect_ms,
             recorded_ms: now_ms(),
         });
-        Ok(())
+        Ok(seq)
     }
 
-    fn sweep(&mut self, s: Sweep, on: &mut dyn FnMut(&Event)) -> Result<(), MissionError> {
+    /// Inspects and records one sweep; its record's sequence and status.
+    fn sweep(
+        &mut self,
+        s: Sweep,
+        on: &mut dyn FnMut(&Event),
+    ) -> Result<(u64, &'static str), MissionError> {
         let t = Instant::now();
         let index = self.state.next_index();
         let label = ScanLabel {
@@ -388,7 +403,8 @@ impl<'a> Mission<'a> {
             Ok(i) => i,
             Err(e) => {
                 let r = Refusal::new(e.code(), format!("{}: {e}", s.name));
-                return self.refuse(&s.name, &r, t.elapsed().as_millis() as u64, on);
+                let seq = self.refuse(&s.name, &r, t.elapsed().as_millis() as u64, on)?;
+                return Ok((seq, "refused"));
             }
         };
         let inspect_ms = t.elapsed().as_millis() as u64;
@@ -465,10 +481,11 @@ impl<'a> Mission<'a> {
             },
         );
         self.this_run += 1;
+        let seq = *seqs.last().expect("the sweep record");
         on(&Event::Sweep {
             sweep: s.name,
             index,
-            sequence: *seqs.last().expect("the sweep record"),
+            sequence: seq,
             status: "inspected",
             code: None,
             reason: None,
@@ -478,7 +495,7 @@ impl<'a> Mission<'a> {
             inspect_ms,
             recorded_ms,
         });
-        Ok(())
+        Ok((seq, "inspected"))
     }
 
     fn selected(&self) -> &Model {

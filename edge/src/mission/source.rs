@@ -121,6 +121,9 @@ pub enum Next {
 pub trait SweepSource: Send {
     /// The next sweep not yet done, `Idle` after waiting a little when there is none.
     fn next(&mut self, done: &dyn Fn(&str) -> bool) -> Next;
+    /// The sweep's record is durable (its sequence; status `inspected` or `refused`): a
+    /// stream acknowledges it to the driver.
+    fn recorded(&mut self, _sweep: &str, _sequence: u64, _status: &str) {}
     /// For the mission_start record.
     fn describe(&self) -> serde_json::Value;
 }
