@@ -326,6 +326,15 @@ impl Outbox {
             .await?;
         if outcome == PutOutcome::Created {
             self.metrics.pending.fetch_add(1, Ordering::Relaxed);
+            // The control room's first sight of a flag, also where no sink is configured.
+            tracing::info!(
+                device = %e.device_id,
+                sequence = e.sequence,
+                class = e.class.as_deref().unwrap_or("-"),
+                deviation_mm = e.deviation_mm.unwrap_or(f64::NAN),
+                record_hash = %e.record_hash,
+                "flag received"
+            );
         }
         self.wake.notify_one();
         Ok(outcome)

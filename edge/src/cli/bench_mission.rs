@@ -71,6 +71,7 @@ impl SweepSource for Repeat {
             pose: self.pose,
             scan: self.scan.clone(),
             blake3: String::new(),
+            raw: None,
         }))
     }
 
@@ -168,6 +169,7 @@ fn bench(a: &MissionBenchArgs) -> Result<ExitCode> {
         inspect: inspect.clone(),
         flags: FlagRule::default(),
         sweep_maps: false,
+        sweep_clouds_every: 0,
         state_dir: scratch.path().join("state"),
         device: DeviceId::new("bench-robot")?,
         key: eds_shared::keys::generate(),

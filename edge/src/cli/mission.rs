@@ -193,6 +193,7 @@ struct FlagsSection {
 struct OutputSection {
     dir: Option<PathBuf>,
     sweep_maps: Option<bool>,
+    sweep_clouds_every: Option<u64>,
     log: Option<PathBuf>,
     voxel_mm: Option<f64>,
     state_dir: Option<PathBuf>,
@@ -293,6 +294,7 @@ fn read_mission(path: &Path) -> Result<Loaded> {
             inspect,
             flags: rule,
             sweep_maps: f.output.sweep_maps.unwrap_or(false),
+            sweep_clouds_every: f.output.sweep_clouds_every.unwrap_or(0),
             state_dir,
             device,
             key,

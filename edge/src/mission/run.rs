@@ -40,6 +40,9 @@ pub struct MissionConfig {
     pub flags: FlagRule,
     /// Attach each sweep's perception maps to its record.
     pub sweep_maps: bool,
+    /// Attach every n-th sweep's cloud as it arrived (bulk, held until a link carries bulk;
+    /// 0: none).
+    pub sweep_clouds_every: u64,
     /// Where the merged route's per-sweep files live.
     pub state_dir: PathBuf,
     /// Device id of the records.
@@ -385,6 +388,7 @@ impl<'a> Mission<'a> {
             pose,
             scan,
             blake3,
+            raw,
         } = s;
         let s = Meta {
             name,
@@ -450,6 +454,13 @@ impl<'a> Mission<'a> {
                 &timings,
             ),
         );
+        if let Some((name, bytes)) = raw
+            .filter(|_| self.cfg.sweep_clouds_every > 0 && index % self.cfg.sweep_clouds_every == 0)
+        {
+            sweep_entry
+                .blobs
+                .push((name, "application/octet-stream".into(), bytes));
+        }
         if self.cfg.sweep_maps {
             for (name, bytes) in &ins.extra_files {
                 sweep_entry

@@ -84,6 +84,8 @@ pub struct Sweep {
     pub scan: ScanData,
     /// BLAKE3 of the sweep's bytes (cloud file, or stream frame), hex.
     pub blake3: String,
+    /// The sweep as it arrived (file name and bytes), for `[output] sweep_clouds_every`.
+    pub raw: Option<(String, Vec<u8>)>,
 }
 
 /// Why a sweep is refused (recorded as a refused `sweep` record; the mission goes on).
@@ -303,8 +305,9 @@ fn read_sweep_files(name: &str, path: &Path, side: &Path, text: &[u8]) -> Result
             ),
         ));
     }
-    let blake3 =
-        pipeline::file_blake3(path).map_err(|e| Refusal::new("bad_scan", e.to_string()))?;
+    let bytes = std::fs::read(path)
+        .map_err(|e| Refusal::new("bad_scan", format!("{}: {e}", path.display())))?;
+    let blake3 = blake3::hash(&bytes).to_hex().to_string();
     to_design_frame(&mut scan, &pose);
     Ok(Sweep {
         name: name.to_owned(),
@@ -312,6 +315,7 @@ fn read_sweep_files(name: &str, path: &Path, side: &Path, text: &[u8]) -> Result
         pose,
         scan,
         blake3,
+        raw: Some((name.to_owned(), bytes)),
     })
 }
 

@@ -311,23 +311,35 @@ fn read_frame(r: &mut dyn Read) -> Result<Option<Frame>, String> {
         )));
     }
     to_design_frame(&mut scan, &pose);
+    let raw_name = format!("{name}.edsw");
     Ok(Some(Frame::Sweep(Box::new(Sweep {
         name,
         timestamp_ms,
         pose,
         scan,
         blake3: hash,
+        raw: Some((raw_name, {
+            let mut f = encode_frame_head(&hb, wide);
+            f.extend_from_slice(&body);
+            f
+        })),
     }))))
+}
+
+fn encode_frame_head(hb: &[u8], wide: bool) -> Vec<u8> {
+    let mut out = Vec::with_capacity(12 + hb.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&[1, u8::from(wide), 0, 0]);
+    out.extend_from_slice(&(hb.len() as u32).to_le_bytes());
+    out.extend_from_slice(hb);
+    out
 }
 
 /// Encodes a sweep frame (f32 coordinates) — for drivers and the simulator.
 pub fn encode_frame(header: &serde_json::Value, points: &[V3]) -> Vec<u8> {
     let hb = header.to_string().into_bytes();
-    let mut out = Vec::with_capacity(12 + hb.len() + points.len() * 12);
-    out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&[1, 0, 0, 0]);
-    out.extend_from_slice(&(hb.len() as u32).to_le_bytes());
-    out.extend_from_slice(&hb);
+    let mut out = encode_frame_head(&hb, false);
+    out.reserve(points.len() * 12);
     for p in points {
         for c in p {
             out.extend_from_slice(&(*c as f32).to_le_bytes());
