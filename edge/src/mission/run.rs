@@ -454,8 +454,8 @@ impl<'a> Mission<'a> {
                 &timings,
             ),
         );
-        if let Some((name, bytes)) = raw
-            .filter(|_| self.cfg.sweep_clouds_every > 0 && index % self.cfg.sweep_clouds_every == 0)
+        if let Some((name, bytes)) =
+            raw.filter(|_| index.checked_rem(self.cfg.sweep_clouds_every) == Some(0))
         {
             sweep_entry
                 .blobs
