@@ -10,7 +10,7 @@
 //! - **dock sync**: the 4-hour mission backlog over the Ethernet profile (simulator at its
 //!   shaped rate), wall time to the receipt, beside the link time for the same bytes;
 //! - **mission backlog over shaped links** (`mission.rs` beside this file): a recorded mission
-//!   (`eds mission record`) synced by the `eds sync` CLI per profile, with and without a
+//!   (`eds mission synthetic`) synced by the `eds sync` CLI per profile, with and without a
 //!   9 s up / 2 s down cut pattern: goodput, wire overhead both ways, duplicates at the cloud;
 //!   and flag latency on VDES with a heatmap in flight.
 //!
@@ -307,7 +307,7 @@ fn dock_sync() -> Value {
     let s = setup(device, false);
     let db = s.dir.join("ledger");
     let out = Command::new(bin("eds"))
-        .args(["mission", "record", "--db"])
+        .args(["mission", "synthetic", "--db"])
         .arg(&db)
         .arg("--key")
         .arg(&s.key_path)

@@ -5,7 +5,7 @@
 //! does not make the cloud store a batch twice; a connection refused before a byte left is not
 //! counted as bytes lost.
 //!
-//! Real processes throughout: `eds mission record`, `eds sync`, `eds ledger append`,
+//! Real processes throughout: `eds mission synthetic`, `eds sync`, `eds ledger append`,
 //! `eds-cloud serve` on a local WORM store, the link simulator on 127.0.0.1.
 
 use std::path::PathBuf;
@@ -35,7 +35,7 @@ fn robot(tag: &str, hours: &str, reports: &str) -> Robot {
     let device = unique_name(tag);
     let db = dir.join("ledger");
     let out = Command::new(bin("eds"))
-        .args(["mission", "record", "--db"])
+        .args(["mission", "synthetic", "--db"])
         .arg(&db)
         .arg("--key")
         .arg(&key)

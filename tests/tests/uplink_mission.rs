@@ -1,4 +1,4 @@
-//! The UC-2 robot: a time-compressed 4-hour mission recorded offline (`eds mission record`:
+//! The UC-2 robot: a time-compressed 4-hour mission recorded offline (`eds mission synthetic`:
 //! 7,200 sweeps, a flag every 15 minutes, three multi-MB reports), then synced by `eds sync
 //! --watch` through the link simulator to a real `eds-cloud serve` on the moto Object Lock
 //! bucket, with flags fanned out to the shared Mosquitto:
@@ -40,14 +40,14 @@ fn record_mission(dir: &Path, device: &str, args: &[&str]) -> (PathBuf, PathBuf,
     let pubkey = keygen(&key);
     let db = dir.join("ledger");
     let out = Command::new(bin("eds"))
-        .args(["mission", "record", "--db"])
+        .args(["mission", "synthetic", "--db"])
         .arg(&db)
         .arg("--key")
         .arg(&key)
         .args(["--device-id", device])
         .args(args)
         .output()
-        .expect("run eds mission record");
+        .expect("run eds mission synthetic");
     assert!(
         out.status.success(),
         "{}",

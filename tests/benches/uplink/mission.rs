@@ -1,5 +1,5 @@
 //! Mission backlog over shaped links (issue #11 item 8): not one blob but what a robot brings
-//! back, recorded with `eds mission record` (sweeps, flags, reports with a JSON report, a
+//! back, recorded with `eds mission synthetic` (sweeps, flags, reports with a JSON report, a
 //! heatmap PNG and a bulk scan each), synced by the real `eds sync --once` CLI through the link
 //! simulator shaped to each profile, once with no cuts and once cut 9 s up / 2 s down.
 //!
@@ -41,13 +41,13 @@ const DEVICE: &str = "bench-mission";
 const UP: Duration = Duration::from_secs(9);
 const DOWN: Duration = Duration::from_secs(2);
 
-/// A mission to record: `eds mission record` arguments.
+/// A mission to record: `eds mission synthetic` arguments.
 struct MissionKind {
     name: &'static str,
     args: &'static [&'static str],
 }
 
-/// The narrow links' mission: `eds mission record` defaults (4 h, a sweep every 2 s, a flag
+/// The narrow links' mission: `eds mission synthetic` defaults (4 h, a sweep every 2 s, a flag
 /// every 15 min, 3 reports of 40 KB JSON + 400 KB PNG + 3 MB scan; 7,221 records, 1.9 MB of
 /// them). VDES-TER carries the records, JSON and heatmaps (3.2 MB, 104 s at ×2 of 15.4 kB/s);
 /// S-VDES the records and JSON (2.0 MB, 80 s at ×4 of 6.25 kB/s).
@@ -179,17 +179,17 @@ fn record(kind: &MissionKind) -> Recorded {
     let db = tmp.path().join("ledger");
     let start = Instant::now();
     let out = Command::new(bin("eds"))
-        .args(["mission", "record", "--db"])
+        .args(["mission", "synthetic", "--db"])
         .arg(&db)
         .arg("--key")
         .arg(&key)
         .args(["--device-id", DEVICE])
         .args(kind.args)
         .output()
-        .expect("run eds mission record");
+        .expect("run eds mission synthetic");
     assert!(
         out.status.success(),
-        "eds mission record: {}",
+        "eds mission synthetic: {}",
         String::from_utf8_lossy(&out.stderr)
     );
     let summary: Value = serde_json::from_slice(&out.stdout).expect("mission summary JSON");
