@@ -124,28 +124,7 @@ fi
 
 # ------------------------------------------------------------------------------ the robot
 say "the robot's route: 150 sweeps through the ground floor, three defects on two walls"
-cat > "$m/defects.toml" <<'TOML'
-[[defect]]
-kind = "depression"
-element = "3jjW3rL656ex34Gws22EfM"
-center = [2.5, 6.0, 1.0]
-area_m2 = 0.08
-depth_mm = 35
-
-[[defect]]
-kind = "bulge"
-element = "3jjW3rL656ex34Gws22EfM"
-center = [5.3, 6.0, 1.2]
-area_m2 = 0.1
-height_mm = 40
-
-[[defect]]
-kind = "depression"
-element = "2XPyKWY018sA1ygZKgQPtU"
-center = [8.2, 7.5, 0.9]
-area_m2 = 0.08
-depth_mm = 40
-TOML
+cp infra/scenarios/fzk-mission-defects.toml "$m/defects.toml"
 $eds mission simulate --ifc "$model" --storey Erdgeschoss --out "$m/all" --sweeps 150 \
   --defects "$m/defects.toml" --truth "$m/truth.json" --malformed truncated@70 \
   --waypoint 1.0,8.0,1.2 --waypoint 3.3,8.0,1.2 --waypoint 4.7,8.0,1.2 --waypoint 7.3,8.0,1.2 \

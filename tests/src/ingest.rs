@@ -196,6 +196,17 @@ pub fn flags_config(queue_url: &str, client_id: &str) -> String {
 
 // ---- eds-cloud processes ---------------------------------------------------------------------
 
+/// `[flags]` of a cloud config fanning flags out to the shared Mosquitto (retry every second),
+/// with a client id unique to `tag`.
+pub fn mqtt_flags(s: &Services, tag: &str) -> String {
+    format!(
+        "[flags]\nretry_interval_secs = 1\n\n[flags.mqtt]\nhost = {:?}\nport = {}\nclient_id = {:?}\n",
+        s.mqtt_host,
+        s.mqtt_port,
+        unique_name(tag)
+    )
+}
+
 /// TOML `[store]` of a local WORM directory.
 pub fn local_store(dir: &Path) -> String {
     format!(

@@ -33,31 +33,8 @@ use serde_json::Value;
 
 const WALL: &str = "3jjW3rL656ex34Gws22EfM";
 
-/// Three defects on two walls of the ground floor, each first seen at a different part of
-/// the route: the north-west room, the north-middle room, the wall between the middle and the
-/// north-east room.
-const DEFECTS: &str = r#"
-[[defect]]
-kind = "depression"
-element = "3jjW3rL656ex34Gws22EfM"
-center = [2.5, 6.0, 1.0]
-area_m2 = 0.08
-depth_mm = 35
-
-[[defect]]
-kind = "bulge"
-element = "3jjW3rL656ex34Gws22EfM"
-center = [5.3, 6.0, 1.2]
-area_m2 = 0.1
-height_mm = 40
-
-[[defect]]
-kind = "depression"
-element = "2XPyKWY018sA1ygZKgQPtU"
-center = [8.2, 7.5, 0.9]
-area_m2 = 0.08
-depth_mm = 40
-"#;
+/// Three defects on two walls of the ground floor (shared with infra/demo.sh).
+const DEFECTS: &str = include_str!("../../infra/scenarios/fzk-mission-defects.toml");
 
 /// The route's waypoints (a jump where a wall is between two).
 const ROUTE: [&str; 8] = [
@@ -316,12 +293,7 @@ fn a_real_mission_flags_each_defect_once_over_the_radio_and_syncs_on_dock() {
         &dir.join("cloud.key"),
         &s3_store(&bucket),
         &[(device, &pubkey)],
-        &format!(
-            "[flags]\nretry_interval_secs = 1\n\n[flags.mqtt]\nhost = {:?}\nport = {}\nclient_id = {:?}\n",
-            s.mqtt_host,
-            s.mqtt_port,
-            unique_name("eds-mission-run-cloud")
-        ),
+        &mqtt_flags(s, "eds-mission-run-cloud"),
     );
     let cloud = Cloud::start(&config, &dir.join("cloud.log"));
     let upstream = cloud.url.trim_start_matches("http://").to_owned();

@@ -162,12 +162,7 @@ fn a_four_hour_mission_syncs_over_a_cut_vdes_link_then_docks_onto_ethernet() {
         &dir.join("cloud.key"),
         &s3_store(&bucket),
         &[(device, &pubkey)],
-        &format!(
-            "[flags]\nretry_interval_secs = 1\n\n[flags.mqtt]\nhost = {:?}\nport = {}\nclient_id = {:?}\n",
-            s.mqtt_host,
-            s.mqtt_port,
-            unique_name("eds-mission-cloud")
-        ),
+        &mqtt_flags(s, "eds-mission-cloud"),
     );
     let cloud = Cloud::start(&config, &dir.join("cloud.log"));
     let upstream = cloud.url.trim_start_matches("http://").to_owned();
