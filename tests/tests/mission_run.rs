@@ -797,3 +797,40 @@ fn a_streamed_mission_acknowledges_each_sweep_and_takes_a_resend_after_a_kill() 
     let flags = recs.iter().filter(|r| r.1 == RecordKind::Flag).count();
     assert_eq!(flags, 1, "the first defect, once");
 }
+
+/// A mission resumed after its state folder was lost: the records stand, the report says
+/// which part of the route its coverage leaves out.
+#[test]
+fn a_mission_resumed_without_its_state_folder_says_what_its_coverage_lacks() {
+    let tmp = workdir();
+    let dir = tmp.path();
+    keygen(&dir.join("device.key"));
+    simulate(dir, 8, "");
+    let mission = write_mission(dir, "fzk-eg-lost-state", None);
+    feed(dir, 1, 3, false);
+    let mut run = Run::start(&mission, false);
+    run.sweep_done("sweep-000003.ply", Duration::from_secs(120));
+    Command::new("kill")
+        .args(["-TERM", &run.child.id().to_string()])
+        .status()
+        .unwrap();
+    let (_, events) = run.finish(Duration::from_secs(60));
+    assert_eq!(events.last().unwrap()["status"], "paused");
+    std::fs::remove_dir_all(dir.join("out/.mission-fzk-eg-lost-state")).unwrap();
+    feed(dir, 4, 8, true);
+    let out = Command::new(bin("eds"))
+        .args(["mission", "run", "-c"])
+        .arg(&mission)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("3 recorded sweep(s) have no merged-route file"),
+        "{err}"
+    );
+    let mj: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("out/mission.json")).unwrap()).unwrap();
+    assert_eq!(mj["merge_missing_sweeps"], 3);
+    assert_eq!(mj["sweeps"], 8);
+}

@@ -544,6 +544,13 @@ fn run_mission(a: RunArgs) -> Result<ExitCode> {
             outcome.anomalies.len(),
             outcome.coverage_pct.map_or(String::new(), |c| format!(", route coverage {} %", eds_inspect::render::pct_1dp(c)))
         );
+        if outcome.merge_missing > 0 {
+            eprintln!(
+                "warning: {} recorded sweep(s) have no merged-route file in {} (deleted or damaged): the report's coverage leaves them out",
+                outcome.merge_missing,
+                cfg.state_dir.display()
+            );
+        }
         for p in &outcome.written {
             outln!("wrote {}", p.display());
         }

@@ -179,6 +179,7 @@ pub struct Mission<'a> {
     perception: Option<&'a dyn Perception>,
     state: Resumed,
     merged: Merged,
+    merge_missing: u64,
     this_run: u64,
 }
 
@@ -213,9 +214,13 @@ impl<'a> Mission<'a> {
         std::fs::create_dir_all(&cfg.state_dir)
             .map_err(|e| MissionError::Io(format!("{}: {e}", cfg.state_dir.display())))?;
         let mut merged = Merged::new(cfg.voxel_m);
+        let mut merge_missing = 0;
         for s in state.sweeps.values().filter(|s| s.inspected) {
-            if let Ok(d) = merge::read_delta(&merge::delta_path(&cfg.state_dir, s.index)) {
-                merged.merge_delta(&d);
+            match merge::read_delta(&merge::delta_path(&cfg.state_dir, s.index)) {
+                Ok(d) => merged.merge_delta(&d),
+                // The state folder lost or damaged: the records stand, the merged coverage
+                // lacks this sweep (reported in the outcome).
+                Err(_) => merge_missing += 1,
             }
         }
         Ok(Mission {
@@ -225,6 +230,7 @@ impl<'a> Mission<'a> {
             perception,
             state,
             merged,
+            merge_missing,
             this_run: 0,
         })
     }
@@ -526,6 +532,7 @@ impl<'a> Mission<'a> {
             refused: self.state.sweeps.len() as u64 - inspected,
             this_run: self.this_run,
             anomalies: self.state.tracker.anomalies.clone(),
+            merge_missing: self.merge_missing,
             ..Outcome::default()
         }
     }
@@ -563,6 +570,7 @@ impl<'a> Mission<'a> {
             "failed": rep.elements.iter().filter(|e| e.verdict == "fail").map(|e| e.global_id.clone()).collect::<Vec<_>>(),
             "anomalies": o.anomalies,
             "merged_points": results.len(),
+            "merge_missing_sweeps": self.merge_missing,
         });
         let mission_json =
             serde_json::to_vec_pretty(&summary).map_err(|e| MissionError::Io(e.to_string()))?;
