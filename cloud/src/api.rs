@@ -27,6 +27,8 @@ pub struct AppState {
     pub limits: Limits,
     /// Start time, for `/healthz`.
     pub started: Instant,
+    /// Who may read what (`[access]`); `None`: reads are open (loopback development).
+    pub access: Option<Arc<crate::access::Access>>,
 }
 
 /// Media type of record streams.
@@ -140,6 +142,10 @@ pub fn app(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .fallback(unknown_route)
         .layer(small)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            authorize,
+        ))
         .layer(axum::middleware::from_fn(json_errors))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
@@ -162,6 +168,123 @@ where
             format!("request task failed: {e}"),
         ))),
     }
+}
+
+/// Scoped read access ([`crate::access`]): every read route but the health probes needs a
+/// bearer token granting its device (or `admin` for `/metrics`); writes pass (the records'
+/// signatures authenticate them). A device the token does not grant answers exactly as an
+/// unregistered one, a blob only such devices reference as an unreferenced one.
+async fn authorize(
+    State(s): State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    use crate::access::{Denied, Want};
+    let Some(access) = s.access.clone() else {
+        return next.run(req).await;
+    };
+    if !matches!(
+        *req.method(),
+        axum::http::Method::GET | axum::http::Method::HEAD
+    ) {
+        return next.run(req).await;
+    }
+    let path = req.uri().path().to_owned();
+    let auth = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_owned);
+    let parts: Vec<&str> = path.trim_start_matches('/').split('/').collect();
+    let verdict = match parts.as_slice() {
+        ["healthz"] | ["readyz"] => return next.run(req).await,
+        ["metrics"] => access
+            .check(auth.as_deref(), Want::Admin)
+            .map_err(|d| (d, None)),
+        ["v1", "devices", device, ..] => {
+            let device = percent_decode(device);
+            access
+                .check(auth.as_deref(), Want::Device(&device))
+                .map_err(|d| (d, Some(GateError::UnknownDevice(device.clone()))))
+        }
+        ["v1", "blobs", hash, ..] => {
+            let owners = blob_owners(&s, hash).await;
+            match owners {
+                // Unreferenced (or not a hash): the handler answers; a valid token is still
+                // required, so a stranger learns nothing.
+                None => access
+                    .check(auth.as_deref(), Want::AnyOf(&[]))
+                    .or_else(|d| match d {
+                        Denied::NotGranted(n) => Ok(n),
+                        other => Err(other),
+                    })
+                    .map_err(|d| (d, None)),
+                Some(devices) => access
+                    .check(auth.as_deref(), Want::AnyOf(&devices))
+                    .map_err(|d| {
+                        let like_unreferenced = GateError::Blob {
+                            code: "blob_not_referenced",
+                            message: format!(
+                                "no stored record references blob {hash}: push its record first"
+                            ),
+                        };
+                        (d, Some(like_unreferenced))
+                    }),
+            }
+        }
+        _ => return next.run(req).await,
+    };
+    match verdict {
+        Ok(name) => {
+            tracing::debug!(token = %name, %path, "read granted");
+            next.run(req).await
+        }
+        Err((Denied::NotGranted(_), Some(hide))) => AppError(hide).into_response(),
+        Err((d @ Denied::NotGranted(_), None)) => {
+            envelope(StatusCode::FORBIDDEN, d.code(), d.message())
+        }
+        Err((d, _)) => {
+            let mut r = envelope(StatusCode::UNAUTHORIZED, d.code(), d.message());
+            r.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                HeaderValue::from_static("Bearer realm=\"edgesentry\""),
+            );
+            r
+        }
+    }
+}
+
+/// The devices whose stored records reference blob `hash` (its reference object), `None` when
+/// none does or `hash` is not one.
+async fn blob_owners(s: &AppState, hash: &str) -> Option<Vec<String>> {
+    let h = parse_hash(hash).ok()?;
+    let r = s
+        .gate
+        .store()
+        .get(&crate::layout::blobref(&h))
+        .await
+        .ok()??;
+    let v: serde_json::Value = serde_json::from_slice(&r).ok()?;
+    Some(vec![v["device_id"].as_str()?.to_owned()])
+}
+
+/// `%XX` escapes of a path segment decoded (device ids are printable ASCII).
+fn percent_decode(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        if b[i] == b'%' && i + 2 < b.len() {
+            if let Ok(x) = u8::from_str_radix(&s[i + 1..i + 3], 16) {
+                out.push(x);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }
 
 async fn unknown_route(uri: axum::http::Uri) -> Response {

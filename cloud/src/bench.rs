@@ -114,6 +114,7 @@ pub async fn run(b: &IngestBench) -> anyhow::Result<IngestResult> {
         gate,
         limits: Limits::default(),
         started: Instant::now(),
+        access: None,
     };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;

@@ -41,6 +41,17 @@ pub struct Config {
     /// Flag fan-out.
     #[serde(default)]
     pub flags: FlagsConfig,
+    /// Scoped read access; without it reads are open (loopback development only).
+    #[serde(default)]
+    pub access: Option<AccessConfig>,
+}
+
+/// `[access]`: the access file (hashed bearer tokens and their scopes, fleets).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AccessConfig {
+    /// The access file (docs/api.md § Access), re-read when it changes.
+    pub file: PathBuf,
 }
 
 /// Which store to use.

@@ -15,6 +15,7 @@
 //! - [`bench`]: `eds-cloud bench ingest`.
 #![forbid(unsafe_code)]
 
+pub mod access;
 pub mod ack;
 pub mod api;
 pub mod aws_http;

@@ -43,6 +43,16 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// Make a bearer token for read access: prints the token once (give it to its holder)
+    /// and, on stderr, the `[[tokens]]` entry for the access file (its SHA-256 only).
+    Token {
+        /// Who holds it (shown in logs and refusals).
+        #[arg(long)]
+        name: String,
+        /// `device:<id>:read`, `fleet:<name>:read` or `admin`; repeatable.
+        #[arg(long = "scope", required = true)]
+        scopes: Vec<String>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -76,6 +86,19 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if let Command::Token { name, scopes } = &cli.command {
+        return match eds_cloud::access::new_token(name, scopes) {
+            Ok((token, entry)) => {
+                println!("{token}");
+                eprintln!("# add to the access file ([access] file):\n{entry}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("eds-cloud token: {e}");
+                ExitCode::from(2)
+            }
+        };
+    }
     let rt = match tokio::runtime::Runtime::new() {
         Ok(rt) => rt,
         Err(e) => {
@@ -92,6 +115,7 @@ fn main() -> ExitCode {
                 }
                 eds_cloud::server::serve(c).await
             }
+            Command::Token { .. } => unreachable!("handled above"),
             Command::Bench {
                 what:
                     BenchCommand::Ingest {

@@ -116,11 +116,26 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
         .with_out_of_order_hold(Duration::from_millis(config.limits.out_of_order_hold_ms))
         .with_cloud_previous_keys(previous_keys),
     );
+    let access = match &config.access {
+        Some(a) => {
+            let acc = crate::access::Access::load(&a.file).map_err(anyhow::Error::msg)?;
+            let (tokens, fleets) = acc.counts();
+            tracing::info!(file = %a.file.display(), tokens, fleets, "scoped read access");
+            Some(Arc::new(acc))
+        }
+        None => {
+            tracing::warn!(
+                "no [access]: every read route is open to whoever reaches the port — loopback development only (docs/api.md § Access)"
+            );
+            None
+        }
+    };
     Ok(Service {
         state: AppState {
             gate,
             limits: config.limits,
             started: Instant::now(),
+            access,
         },
         outbox,
     })

@@ -48,6 +48,7 @@ async fn serve(devices: &[eds_cloud::config::DeviceConfig]) -> (SocketAddr, temp
         gate,
         limits: Limits::default(),
         started: std::time::Instant::now(),
+        access: None,
     });
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();

@@ -62,6 +62,7 @@ async fn replica(dir: &std::path::Path, devices: &[DeviceConfig], hold: Duration
         gate,
         limits: Limits::default(),
         started: std::time::Instant::now(),
+        access: None,
     });
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();

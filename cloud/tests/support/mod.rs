@@ -164,5 +164,6 @@ pub fn router(gate: Arc<Gate>) -> axum::Router {
             out_of_order_hold_ms: 0,
         },
         started: std::time::Instant::now(),
+        access: None,
     })
 }

@@ -285,6 +285,7 @@ fn read_mission(path: &Path) -> Result<Loaded> {
     let mut sync = f.sync;
     if let Some(s) = sync.as_mut() {
         s.link_file = s.link_file.as_deref().map(rel);
+        s.token_file = s.token_file.as_deref().map(rel);
         s.key = Some(s.key.as_deref().map_or_else(|| key_path.clone(), rel));
     }
     Ok(Loaded {

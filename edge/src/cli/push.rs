@@ -34,13 +34,29 @@ pub struct PushArgs {
     /// refused and not stored.
     #[arg(long = "cloud-pubkey")]
     cloud_pubkeys: Vec<String>,
+    /// A file holding a bearer token for the ingest's read routes (its scoped access).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
     /// Print one JSON object (the summary, or the error) instead of progress lines.
     #[arg(long)]
     json: bool,
 }
 
 pub fn run(a: PushArgs) -> Result<ExitCode> {
-    let client = Client::new(&a.url, ClientOptions::default())?;
+    let bearer = match &a.token_file {
+        Some(p) => Some(
+            eds_edge::push::client::read_token_file(p)
+                .map_err(|e| anyhow::anyhow!("--token-file {e}"))?,
+        ),
+        None => None,
+    };
+    let client = Client::new(
+        &a.url,
+        ClientOptions {
+            bearer,
+            ..ClientOptions::default()
+        },
+    )?;
     let ledger = Ledger::open_existing(&a.db)?;
     if ledger.is_empty()? {
         if a.json {

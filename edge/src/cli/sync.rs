@@ -80,6 +80,9 @@ struct SyncRunArgs {
     /// The device's secret key file: signs compact flag frames sent ahead of the chain.
     #[arg(long)]
     key: Option<PathBuf>,
+    /// A file holding a bearer token for the ingest's read routes (its scoped access).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
     /// The cloud's public key (hex; repeatable): receipts countersigned by another key are
     /// refused and not stored.
     #[arg(long = "cloud-pubkey")]
@@ -150,6 +153,7 @@ pub(super) struct SyncFile {
     pub(super) link: Option<String>,
     pub(super) link_file: Option<PathBuf>,
     pub(super) link_url: Option<String>,
+    pub(super) token_file: Option<PathBuf>,
     workers: Option<u32>,
     batch_records: Option<u32>,
     acks: Option<Acks>,
@@ -183,6 +187,9 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
     }
     if a.key.is_some() {
         file.key = a.key.clone();
+    }
+    if a.token_file.is_some() {
+        file.token_file = a.token_file.clone();
     }
     file.cloud_pubkeys.extend(a.cloud_pubkeys.iter().cloned());
     file.workers = a.workers.or(file.workers);
@@ -277,6 +284,12 @@ pub(super) fn sync_options(
     }
     if let Some(k) = file.key.as_ref() {
         options.key = Some(eds_shared::keys::read_secret_key(k)?);
+    }
+    if let Some(t) = file.token_file.as_ref() {
+        options.token = Some(
+            eds_edge::push::client::read_token_file(t)
+                .map_err(|e| anyhow::anyhow!("{what}: token_file {e}"))?,
+        );
     }
     options.trusted_cloud_keys = super::push::parse_cloud_keys(&file.cloud_pubkeys)?;
     options.workers = file.workers.unwrap_or(2).clamp(2, 64) as usize;

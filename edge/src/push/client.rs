@@ -47,7 +47,7 @@ impl Default for RetryPolicy {
 }
 
 /// Client settings.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct ClientOptions {
     /// Retries of transient failures.
     pub retry: RetryPolicy,
@@ -61,6 +61,9 @@ pub struct ClientOptions {
     /// instead of JSON that grows with the batch or the upload, for narrow links. A server
     /// that answers JSON anyway is understood too (the answer's `Content-Type` decides).
     pub compact_acks: bool,
+    /// A bearer token sent with every request (`Authorization: Bearer …`): the ingest's read
+    /// routes need one when it has scoped access configured (docs/api.md § Access).
+    pub bearer: Option<String>,
 }
 
 impl Default for ClientOptions {
@@ -70,8 +73,22 @@ impl Default for ClientOptions {
             connect_timeout: Duration::from_secs(5),
             read_timeout: Duration::from_secs(120),
             compact_acks: false,
+            bearer: None,
         }
     }
+}
+
+/// Reads a bearer token from a file (the token on its first line); the error names the file.
+pub fn read_token_file(path: &std::path::Path) -> Result<String, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let t = text.lines().next().unwrap_or("").trim();
+    if t.is_empty() || t.chars().any(|c| c.is_whitespace() || c.is_control()) {
+        return Err(format!(
+            "{}: expected a bearer token on the first line",
+            path.display()
+        ));
+    }
+    Ok(t.to_owned())
 }
 
 /// The server's answer to a request it did not accept.
@@ -634,6 +651,9 @@ impl Client {
         attempt: u32,
     ) -> Attempt {
         let mut req = self.agent.request(method, url);
+        if let Some(t) = &self.options.bearer {
+            req = req.set("Authorization", &format!("Bearer {t}"));
+        }
         if let Some(accept) = accept {
             req = req.set("Accept", accept);
         }

@@ -122,6 +122,8 @@ pub struct SyncOptions {
     pub trusted_cloud_keys: Vec<ed25519_dalek::VerifyingKey>,
     /// How record batches and chunks are acknowledged.
     pub acks: AckMode,
+    /// Bearer token for the ingest's read routes (head, blob status) under scoped access.
+    pub token: Option<String>,
 }
 
 /// How the cloud acknowledges record batches and chunks (docs/formats.md §3.1–3.2).
@@ -175,6 +177,7 @@ impl SyncOptions {
             give_up_after: Duration::from_secs(600),
             trusted_cloud_keys: Vec::new(),
             acks: AckMode::Auto,
+            token: None,
         }
     }
 }
@@ -249,6 +252,7 @@ impl Engine {
                         attempts: 1,
                         ..HttpRetry::default()
                     },
+                    bearer: options.token.clone(),
                     ..o
                 },
             )

@@ -1,0 +1,230 @@
+//! Scoped read access on a real `eds-cloud serve` (issue #15, part 2): the read routes need a
+//! bearer token whose scopes grant the device; an ungranted device answers exactly as an
+//! unregistered one; `/metrics` needs `admin`; health probes stay open; writes are
+//! authenticated by their signatures; a token is revoked by editing the access file, without a
+//! restart; `eds push` and `eds sync` carry a device's token.
+
+use std::process::Command;
+use std::time::Duration;
+
+use eds_tests::bin;
+use eds_tests::ingest::*;
+use serde_json::Value;
+
+/// `GET url` with an optional bearer token: status, JSON body (or `{"raw"}`), WWW-Authenticate.
+fn get(url: &str, token: Option<&str>) -> (u16, Value, Option<String>) {
+    let mut req = ureq::get(url).timeout(Duration::from_secs(30));
+    if let Some(t) = token {
+        req = req.set("Authorization", &format!("Bearer {t}"));
+    }
+    let resp = match req.call() {
+        Ok(r) => r,
+        Err(ureq::Error::Status(_, r)) => r,
+        Err(e) => panic!("GET {url}: {e}"),
+    };
+    let status = resp.status();
+    let www = resp.header("WWW-Authenticate").map(str::to_owned);
+    let text = resp.into_string().unwrap_or_default();
+    let body = serde_json::from_str(&text).unwrap_or_else(|_| serde_json::json!({"raw": text}));
+    (status, body, www)
+}
+
+/// `eds-cloud token --name N --scope S…`: the token (stdout) and the entry (stderr).
+fn make_token(name: &str, scopes: &[&str]) -> (String, String) {
+    let mut cmd = Command::new(bin("eds-cloud"));
+    cmd.args(["token", "--name", name]);
+    for s in scopes {
+        cmd.args(["--scope", s]);
+    }
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let token = String::from_utf8_lossy(&out.stdout).trim().to_owned();
+    let entry = String::from_utf8_lossy(&out.stderr)
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(
+        !entry.contains(&token),
+        "the entry holds the hash, never the token"
+    );
+    (token, entry)
+}
+
+fn code(v: &Value) -> &str {
+    v["error"]["code"].as_str().unwrap_or("")
+}
+
+#[test]
+fn reads_need_a_token_that_grants_the_device_and_revocation_needs_no_restart() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (dev_a, dev_b) = ("robot-a", "robot-b");
+    let key_a = eds_shared::keys::generate();
+    let key_b = eds_shared::keys::generate();
+    let (t_dev, e_dev) = make_token("robot-a-uplink", &["device:robot-a:read"]);
+    let (t_reg, e_reg) = make_token("regulator-north", &["fleet:north:read"]);
+    let (t_con, e_con) = make_token("contractor-b", &["device:robot-b:read"]);
+    let (t_adm, e_adm) = make_token("ops", &["admin"]);
+    let access = dir.join("access.toml");
+    let fleets = "[fleets]\nnorth = [\"robot-a\"]\n\n";
+    std::fs::write(
+        &access,
+        format!("{fleets}{e_dev}\n{e_reg}\n{e_con}\n{e_adm}\n"),
+    )
+    .unwrap();
+    let config = write_config(
+        &dir.join("cloud.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store")),
+        &[(dev_a, &pubkey_hex(&key_a)), (dev_b, &pubkey_hex(&key_b))],
+        &format!("[access]\nfile = {:?}\n", access.display().to_string()),
+    );
+    let cloud = Cloud::start(&config, &dir.join("cloud.log"));
+    let url = &cloud.url;
+
+    // Writes: signatures authenticate them; a device's push reads its head with its token.
+    let db = dir.join("ledger-a");
+    build_ledger(&db, &key_a, dev_a, 5, "a", |s| {
+        (s == 2).then(|| vec![7u8; 3000])
+    });
+    let no_token = push(&db, url, &[]);
+    assert_eq!(no_token.code, 1, "refused: {:?}", no_token.json);
+    assert_eq!(
+        no_token.json["error"]["code"], "token_required",
+        "{}",
+        no_token.json
+    );
+    let tok = dir.join("robot-a.token");
+    std::fs::write(&tok, format!("{t_dev}\n")).unwrap();
+    let ok = push(&db, url, &["--token-file", tok.to_str().unwrap()]);
+    assert_eq!(ok.code, 0, "{}", ok.stderr);
+    let db_b = dir.join("ledger-b");
+    build_ledger(&db_b, &key_b, dev_b, 2, "b", |_| None);
+    let tok_b = dir.join("robot-b.token");
+    std::fs::write(&tok_b, &t_con).unwrap();
+    assert_eq!(
+        push(&db_b, url, &["--token-file", tok_b.to_str().unwrap()]).code,
+        0
+    );
+
+    let head = |dev: &str, t: Option<&str>| get(&format!("{url}/v1/devices/{dev}/head"), t);
+    // No token, a malformed or unknown one: 401 with WWW-Authenticate, whatever the device.
+    let (s, v, www) = head(dev_a, None);
+    assert_eq!((s, code(&v)), (401, "token_required"), "{v}");
+    assert!(www.is_some_and(|w| w.starts_with("Bearer")));
+    assert_eq!(code(&head("no-such-device", None).1), "token_required");
+    assert_eq!(code(&head(dev_a, Some("eds_00")).1), "token_invalid");
+    // The device's own token, the regulator's fleet, the admin.
+    assert_eq!(head(dev_a, Some(&t_dev)).0, 200);
+    assert_eq!(head(dev_a, Some(&t_reg)).1["records"], 5);
+    assert_eq!(head(dev_a, Some(&t_adm)).0, 200);
+    // Not granted: the same answer as an unregistered device (ids do not leak).
+    let (s1, v1, _) = head(dev_b, Some(&t_reg));
+    let (s2, v2, _) = head("no-such-device", Some(&t_adm));
+    assert_eq!((s1, code(&v1)), (404, "unknown_device"), "{v1}");
+    assert_eq!(s1, s2);
+    assert_eq!(
+        v1["error"]["message"].as_str().unwrap().replace(dev_b, "X"),
+        v2["error"]["message"]
+            .as_str()
+            .unwrap()
+            .replace("no-such-device", "X")
+    );
+    for route in ["records", "checkpoint", "bundle", "beacons"] {
+        let (s, v, _) = get(&format!("{url}/v1/devices/{dev_a}/{route}"), Some(&t_con));
+        assert_eq!((s, code(&v)), (404, "unknown_device"), "{route}: {v}");
+        let (s, _, _) = get(&format!("{url}/v1/devices/{dev_a}/{route}"), Some(&t_reg));
+        assert_ne!(s, 404, "{route} granted to the fleet");
+    }
+    // Blobs: readable by whoever may read a device that references them.
+    let blob = hex::encode(blake3::hash(&[7u8; 3000]).as_bytes());
+    let content = format!("{url}/v1/blobs/{blob}/content");
+    assert_eq!(get(&content, Some(&t_reg)).0, 200);
+    let (s, v, _) = get(&content, Some(&t_con));
+    assert_eq!((s, code(&v)), (409, "blob_not_referenced"), "{v}");
+    assert_eq!(code(&get(&content, None).1), "token_required");
+    // Metrics: admin only; health probes open.
+    let (s, v, _) = get(&format!("{url}/metrics"), Some(&t_reg));
+    assert_eq!((s, code(&v)), (403, "forbidden"), "{v}");
+    assert_eq!(get(&format!("{url}/metrics"), Some(&t_adm)).0, 200);
+    assert_eq!(get(&format!("{url}/healthz"), None).0, 200);
+
+    // Revoked by editing the file: refused within a few seconds, no restart.
+    let revoked = e_reg.replace("scopes = ", "revoked = true\nscopes = ");
+    std::fs::write(
+        &access,
+        format!("{fleets}{e_dev}\n{revoked}\n{e_con}\n{e_adm}\n"),
+    )
+    .unwrap();
+    let mut last = Value::Null;
+    for _ in 0..50 {
+        let (_, v, _) = head(dev_a, Some(&t_reg));
+        if code(&v) == "token_revoked" {
+            last = v;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(code(&last), "token_revoked", "{last}");
+    assert!(last["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("regulator-north"));
+    // The uplink with its token (`eds sync`), as a robot under scoped access.
+    build_ledger(&db, &key_a, dev_a, 3, "a2", |_| None);
+    let out = Command::new(bin("eds"))
+        .args(["sync", "--json", "--db"])
+        .arg(&db)
+        .args(["--url", url, "--token-file"])
+        .arg(&tok)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(head(dev_a, Some(&t_adm)).1["records"], 8);
+}
+
+#[test]
+fn a_bad_access_file_stops_the_service_at_start_naming_the_entry() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let access = dir.join("access.toml");
+    std::fs::write(
+        &access,
+        "[[tokens]]\nname = \"x\"\nsha256 = \"00\"\nscopes = [\"admin\"]\n",
+    )
+    .unwrap();
+    let config = write_config(
+        &dir.join("cloud.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store")),
+        &[],
+        &format!("[access]\nfile = {:?}\n", access.display().to_string()),
+    );
+    let out = Command::new(bin("eds-cloud"))
+        .args(["serve", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("access.toml") && err.contains("sha256"),
+        "{err}"
+    );
+    // A bad scope given to `eds-cloud token` is refused too.
+    let out = Command::new(bin("eds-cloud"))
+        .args(["token", "--name", "x", "--scope", "device:x:write"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("device:x:write"));
+}
