@@ -29,6 +29,10 @@ pub struct AppState {
     pub started: Instant,
     /// Who may read what (`[access]`); `None`: reads are open (loopback development).
     pub access: Option<Arc<crate::access::Access>>,
+    /// Request rate limits (`[rate]`); `None`: none.
+    pub rate: Option<Arc<crate::rate::Limiter>>,
+    /// Longest a request may take.
+    pub request_timeout: std::time::Duration,
 }
 
 /// Media type of record streams.
@@ -146,6 +150,14 @@ pub fn app(state: AppState) -> Router {
             state.clone(),
             authorize,
         ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            limit_rate,
+        ))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            state.request_timeout,
+        ))
         .layer(axum::middleware::from_fn(json_errors))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
@@ -167,6 +179,61 @@ where
         Err(e) => Err(GateError::Store(crate::store::StoreError::Backend(
             format!("request task failed: {e}"),
         ))),
+    }
+}
+
+/// Abuse limits ([`crate::rate`]): a token per request from the client address's bucket and,
+/// under `/v1/devices/{device}/`, the device's; `429 rate_limited` with `Retry-After` when a
+/// bucket is empty (health probes pass).
+async fn limit_rate(
+    State(s): State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let Some(rate) = s.rate.clone() else {
+        return next.run(req).await;
+    };
+    let path = req.uri().path();
+    if matches!(path, "/healthz" | "/readyz") {
+        return next.run(req).await;
+    }
+    let now = Instant::now();
+    let source = req
+        .extensions()
+        .get::<axum::extract::ConnectInfo<crate::conn::Peer>>()
+        .map(|c| c.0 .0.ip().to_string());
+    let device = path
+        .strip_prefix("/v1/devices/")
+        .and_then(|r| r.split('/').next())
+        .map(percent_decode);
+    let verdict = match (&rate.source, source) {
+        (Some(b), Some(ip)) => b.take(&ip, now).map_err(|w| ("source", w, ip)),
+        _ => Ok(()),
+    }
+    .and_then(|()| match (&rate.device, device) {
+        (Some(b), Some(d)) => b.take(&d, now).map_err(|w| ("device", w, d)),
+        _ => Ok(()),
+    });
+    match verdict {
+        Ok(()) => next.run(req).await,
+        Err((scope, wait, who)) => {
+            s.gate
+                .metrics
+                .inc(&format!("eds_rate_limited_total{{scope=\"{scope}\"}}"));
+            let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
+            let mut r = envelope(
+                StatusCode::TOO_MANY_REQUESTS,
+                "rate_limited",
+                format!(
+                    "too many requests from this {scope} ({}); retry after {secs} s",
+                    truncated(&who, MAX_ECHO_CHARS)
+                ),
+            );
+            if let Ok(v) = HeaderValue::from_str(&secs.to_string()) {
+                r.headers_mut().insert(header::RETRY_AFTER, v);
+            }
+            r
+        }
     }
 }
 
@@ -324,6 +391,7 @@ async fn json_errors(req: axum::extract::Request, next: axum::middleware::Next) 
         StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
         StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
         StatusCode::NOT_FOUND => "no_such_route",
+        StatusCode::REQUEST_TIMEOUT => "request_timeout",
         s if s.is_server_error() => "internal",
         _ => "bad_request",
     };

@@ -115,6 +115,8 @@ pub async fn run(b: &IngestBench) -> anyhow::Result<IngestResult> {
         limits: Limits::default(),
         started: Instant::now(),
         access: None,
+        rate: None,
+        request_timeout: std::time::Duration::from_secs(300),
     };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;

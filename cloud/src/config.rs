@@ -44,6 +44,9 @@ pub struct Config {
     /// Scoped read access; without it reads are open (loopback development only).
     #[serde(default)]
     pub access: Option<AccessConfig>,
+    /// Abuse limits: request rates per client address and per device, request timeout.
+    #[serde(default)]
+    pub rate: crate::rate::RateConfig,
 }
 
 /// `[access]`: the access file (hashed bearer tokens and their scopes, fleets).

@@ -35,6 +35,19 @@ impl axum::serve::Listener for EnvelopeListener {
     }
 }
 
+/// The client address of a connection, for the per-source rate limit
+/// (`into_make_service_with_connect_info::<Peer>()`).
+#[derive(Debug, Clone, Copy)]
+pub struct Peer(pub std::net::SocketAddr);
+
+impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, EnvelopeListener>>
+    for Peer
+{
+    fn connect_info(stream: axum::serve::IncomingStream<'_, EnvelopeListener>) -> Self {
+        Peer(*stream.remote_addr())
+    }
+}
+
 /// A connection that rewrites hyper's bodiless parse-error responses into the JSON envelope.
 #[derive(Debug)]
 pub struct Envelope<T> {

@@ -29,6 +29,7 @@ pub mod frames;
 pub mod gate;
 pub mod layout;
 pub mod metrics;
+pub mod rate;
 pub mod receipts;
 pub mod registry;
 pub mod server;

@@ -116,6 +116,7 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
         .with_out_of_order_hold(Duration::from_millis(config.limits.out_of_order_hold_ms))
         .with_cloud_previous_keys(previous_keys),
     );
+    config.rate.check().map_err(anyhow::Error::msg)?;
     let access = match &config.access {
         Some(a) => {
             let acc = crate::access::Access::load(&a.file).map_err(anyhow::Error::msg)?;
@@ -136,6 +137,8 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
             limits: config.limits,
             started: Instant::now(),
             access,
+            rate: Some(Arc::new(crate::rate::Limiter::new(&config.rate))),
+            request_timeout: Duration::from_secs(config.rate.request_timeout_secs),
         },
         outbox,
     })
@@ -160,9 +163,12 @@ pub async fn serve(config: Config) -> anyhow::Result<()> {
         use std::io::Write as _;
         let _ = writeln!(std::io::stdout(), "listening on http://{addr}");
     }
-    axum::serve(crate::conn::EnvelopeListener(listener), app(service.state))
-        .with_graceful_shutdown(shutdown())
-        .await?;
+    axum::serve(
+        crate::conn::EnvelopeListener(listener),
+        app(service.state).into_make_service_with_connect_info::<crate::conn::Peer>(),
+    )
+    .with_graceful_shutdown(shutdown())
+    .await?;
     Ok(())
 }
 

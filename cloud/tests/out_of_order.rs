@@ -63,6 +63,8 @@ async fn replica(dir: &std::path::Path, devices: &[DeviceConfig], hold: Duration
         limits: Limits::default(),
         started: std::time::Instant::now(),
         access: None,
+        rate: None,
+        request_timeout: std::time::Duration::from_secs(300),
     });
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();

@@ -228,3 +228,96 @@ fn a_bad_access_file_stops_the_service_at_start_naming_the_entry() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("device:x:write"));
 }
+
+/// Abuse limits: a device or a source over its bucket gets `429 rate_limited` with
+/// `Retry-After` before any work; health probes are not limited; a request slower than the
+/// timeout gets `408 request_timeout`; bad limits stop the service at start naming the key.
+#[test]
+fn floods_are_answered_429_and_slow_requests_408() {
+    use std::io::{Read, Write};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let key = eds_shared::keys::generate();
+    let config = write_config(
+        &dir.join("cloud.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store")),
+        &[("robot-a", &pubkey_hex(&key))],
+        "[rate]\nper_device_per_s = 0.5\nper_device_burst = 2\nper_source_per_s = 1\nper_source_burst = 6\nrequest_timeout_secs = 1\n",
+    );
+    let cloud = Cloud::start(&config, &dir.join("cloud.log"));
+    let url = &cloud.url;
+    let head = |d: &str| get(&format!("{url}/v1/devices/{d}/head"), None);
+    assert_ne!(head("robot-a").0, 429);
+    assert_ne!(head("robot-a").0, 429);
+    let (s, v, _) = head("robot-a");
+    assert_eq!((s, code(&v)), (429, "rate_limited"), "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("device"));
+    // Another device has its own bucket; the source's bucket (6) is nearly spent now.
+    assert_ne!(head("robot-b").0, 429);
+    for _ in 0..5 {
+        assert_eq!(
+            get(&format!("{url}/healthz"), None).0,
+            200,
+            "probes are not limited"
+        );
+    }
+    let mut limited_source = false;
+    for _ in 0..4 {
+        let (s, v, _) = get(&format!("{url}/v1/blobs/{}", "0".repeat(64)), None);
+        if s == 429 {
+            assert!(
+                v["error"]["message"].as_str().unwrap().contains("source"),
+                "{v}"
+            );
+            limited_source = true;
+        }
+    }
+    assert!(limited_source, "the source's bucket ran out");
+    let resp = ureq::get(&format!("{url}/v1/devices/robot-a/head")).call();
+    match resp {
+        Err(ureq::Error::Status(429, r)) => {
+            let after: u64 = r.header("Retry-After").unwrap().parse().unwrap();
+            assert!((1..=3).contains(&after), "{after}");
+        }
+        other => panic!("expected 429, got {other:?}"),
+    }
+    std::thread::sleep(Duration::from_millis(2500));
+    let (_, m, _) = get(&format!("{url}/metrics"), None);
+    let text = m["raw"].as_str().unwrap_or_default().to_owned();
+    assert!(
+        text.contains("eds_rate_limited_total{scope=\"device\"}"),
+        "{text}"
+    );
+    assert!(text.contains("eds_rate_limited_total{scope=\"source\"}"));
+
+    // Slow-loris: a body that never comes is cut at the timeout with a JSON 408.
+    let addr = url.trim_start_matches("http://");
+    let mut c = std::net::TcpStream::connect(addr).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        c,
+        "POST /v1/devices/robot-a/records HTTP/1.1\r\nHost: x\r\nContent-Type: application/vnd.edgesentry.records\r\nContent-Length: 1000\r\n\r\nabc"
+    )
+    .unwrap();
+    let mut answer = String::new();
+    let _ = c.read_to_string(&mut answer);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("request_timeout"), "{answer}");
+
+    // Bad limits: refused at start, naming the key.
+    let bad = write_config(
+        &dir.join("bad.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store2")),
+        &[],
+        "[rate]\nper_source_per_s = -1\n",
+    );
+    let out = Command::new(bin("eds-cloud"))
+        .args(["serve", "--config"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("[rate] per_source_per_s"));
+}

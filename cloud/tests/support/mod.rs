@@ -165,5 +165,7 @@ pub fn router(gate: Arc<Gate>) -> axum::Router {
         },
         started: std::time::Instant::now(),
         access: None,
+        rate: None,
+        request_timeout: std::time::Duration::from_secs(300),
     })
 }
