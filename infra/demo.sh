@@ -12,7 +12,8 @@
 #     else the ingest's log) while the backlog waits; docking switches to Ethernet and the
 #     backlog syncs; the regulator's `eds-verify` checks the cloud's bundle.
 #
-# Usage: bash infra/demo.sh [OUT_DIR]   (default target/demo)
+# Usage: bash infra/demo.sh [OUT_DIR]   (default target/demo; EDS_DEMO_NO_MQTT=1 shows the
+# control room from the ingest's log as on a machine without Mosquitto)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-target/demo}
@@ -75,7 +76,7 @@ mkdir -p "$m/cloud" "$m/sweeps"
 $eds keygen --out "$m/device.key" >/dev/null
 pub=$(cat "$m/device.key.pub")
 mqtt=
-if command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ]; then
+if [ -z "${EDS_DEMO_NO_MQTT:-}" ] && { command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ]; }; then
   mosq=$(command -v mosquitto || echo /usr/sbin/mosquitto)
   port=$((20000 + RANDOM % 20000))
   printf 'listener %s 127.0.0.1\nallow_anonymous true\npersistence false\n' "$port" > "$m/mosquitto.conf"
