@@ -120,6 +120,15 @@ pub struct Limits {
     /// `sequence_gap`; 0 refuses at once. At most `gate::MAX_HELD_BATCHES` per device wait.
     #[serde(default = "default_hold_ms")]
     pub out_of_order_hold_ms: u64,
+    /// Beacons no stored record authenticates yet, stored per device per hour at most (they
+    /// are unauthenticated writes); the rest are answered `over_quota`.
+    #[serde(default = "default_beacon_quota")]
+    pub beacons_per_device_per_hour: u32,
+}
+
+fn default_beacon_quota() -> u32 {
+    // An AIS beacon every 11 s is ~330 an hour; room for a few times that.
+    1200
 }
 
 impl Default for Limits {
@@ -129,6 +138,7 @@ impl Default for Limits {
             max_chunk_bytes: default_chunk_bytes(),
             max_blob_bytes: default_blob_bytes(),
             out_of_order_hold_ms: default_hold_ms(),
+            beacons_per_device_per_hour: default_beacon_quota(),
         }
     }
 }

@@ -296,6 +296,24 @@ impl Gate {
         result
     }
 
+    /// One unauthenticated beacon of `device` against its hourly quota.
+    fn take_beacon_quota(&self, device: &str) -> bool {
+        if self.beacon_quota == u32::MAX {
+            return true;
+        }
+        let now = std::time::Instant::now();
+        let mut m = self.beacon_counts.lock().unwrap_or_else(|e| e.into_inner());
+        let (start, n) = m.entry(device.to_owned()).or_insert((now, 0));
+        if now.duration_since(*start) >= std::time::Duration::from_secs(3600) {
+            (*start, *n) = (now, 0);
+        }
+        if *n >= self.beacon_quota {
+            return false;
+        }
+        *n += 1;
+        true
+    }
+
     async fn beacons_inner(&self, body: &[u8]) -> Result<BeaconOutcome, GateError> {
         let beacons =
             Beacon::decode_concatenated(body).map_err(|(index, e)| GateError::Uplink {
@@ -355,6 +373,18 @@ impl Gate {
         }
         let mut results = Vec::with_capacity(beacons.len());
         for (b, (device, seq, c)) in beacons.iter().zip(checked) {
+            let authenticated = c == BeaconCheck::Authenticated;
+            if !authenticated && !self.take_beacon_quota(device) {
+                self.metrics.inc("eds_beacons_over_quota_total");
+                results.push(BeaconResult {
+                    device_id: device.to_owned(),
+                    sequence: seq,
+                    alert: b.alert.name(),
+                    status: "over_quota",
+                    authenticated,
+                });
+                continue;
+            }
             let put = self
                 .store
                 .put_if_absent(

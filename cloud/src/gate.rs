@@ -292,6 +292,10 @@ pub struct Gate {
     effects_done: std::sync::Mutex<HashMap<String, u64>>,
     /// Single flight (and spacing) of [`Gate::recover_all_effects`]: when it last finished.
     recover_all: Mutex<Option<std::time::Instant>>,
+    /// Unauthenticated beacons stored per device per hour at most (`limits.beacons_per_device_per_hour`).
+    pub(crate) beacon_quota: u32,
+    /// Per device: the start of its current hour and the beacons stored in it (this replica).
+    pub(crate) beacon_counts: std::sync::Mutex<HashMap<String, (std::time::Instant, u32)>>,
 }
 
 /// Shortest spacing of two runs of [`Gate::recover_all_effects`] (it is reachable without
@@ -324,7 +328,17 @@ impl Gate {
             devices: std::sync::Mutex::new(HashMap::new()),
             effects_done: std::sync::Mutex::new(HashMap::new()),
             recover_all: Mutex::new(None),
+            beacon_quota: u32::MAX,
+            beacon_counts: std::sync::Mutex::new(HashMap::new()),
         }
+    }
+
+    /// Stores at most `n` beacons per device per hour that no stored record authenticates
+    /// yet (beacons are unauthenticated writes: a stranger can forge them); the rest of an
+    /// upload is answered `over_quota` and not stored.
+    pub fn with_beacon_quota(mut self, n: u32) -> Self {
+        self.beacon_quota = n;
+        self
     }
 
     /// Also accepts countersignatures by these cloud keys on stored checkpoints (an earlier

@@ -114,6 +114,7 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
         )
         .with_max_blob_bytes(config.limits.max_blob_bytes)
         .with_out_of_order_hold(Duration::from_millis(config.limits.out_of_order_hold_ms))
+        .with_beacon_quota(config.limits.beacons_per_device_per_hour)
         .with_cloud_previous_keys(previous_keys),
     );
     config.rate.check().map_err(anyhow::Error::msg)?;

@@ -69,6 +69,10 @@ struct Service {
 }
 
 fn service(devices: &[DeviceConfig]) -> Service {
+    service_with(devices, u32::MAX)
+}
+
+fn service_with(devices: &[DeviceConfig], beacon_quota: u32) -> Service {
     let dir = tempfile::tempdir().unwrap();
     let store: Arc<dyn ObjectStore> = Arc::new(LocalStore::open(dir.path()).unwrap());
     let sink = Arc::new(RecordingSink::default());
@@ -83,7 +87,8 @@ fn service(devices: &[DeviceConfig]) -> Service {
         "edgesentry/cloud/test".into(),
         Some(outbox.clone()),
         Arc::new(Metrics::default()),
-    );
+    )
+    .with_beacon_quota(beacon_quota);
     Service {
         app: router(Arc::new(gate)),
         store,
@@ -516,6 +521,47 @@ async fn beacons_are_stored_and_authenticated_by_the_stored_record() {
     let m = metrics(&s).await;
     assert!(m.contains("eds_beacons_total{status=\"stored\"} 2"), "{m}");
     assert!(m.contains("eds_beacons_authenticated_total 3"), "{m}");
+}
+
+/// Beacons are unauthenticated writes: past the hourly quota of a device, the ones no stored
+/// record authenticates are answered `over_quota` and not stored; authenticated ones still are.
+#[tokio::test(flavor = "multi_thread")]
+async fn unauthenticated_beacons_past_the_hourly_quota_are_not_stored() {
+    let mut d = device_with_flag("vessel-02", 6);
+    d.append(RecordKind::Sweep, &[], b"");
+    d.append(RecordKind::Sweep, &[], b"");
+    let s = service_with(&[d.registry_entry("active")], 2);
+    push(&s, &d, 0..2).await;
+    let body: Vec<u8> = [
+        beacon(&d.records[1], BeaconAlert::Heartbeat),
+        beacon(&d.records[3], BeaconAlert::Heartbeat),
+        beacon(&d.records[4], BeaconAlert::Heartbeat),
+        beacon(&d.records[5], BeaconAlert::Heartbeat),
+    ]
+    .concat();
+    let (status, v) = call(&s.app, "POST", "/v1/beacons", body).await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    let statuses: Vec<&str> = v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["status"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        statuses,
+        ["stored", "stored", "stored", "over_quota"],
+        "{v}"
+    );
+    assert_eq!(v["results"][0]["authenticated"], true);
+    assert_eq!(
+        stored_keys(&s, &layout::beacons_prefix(&d.id)).await,
+        [
+            layout::beacon(&d.id, 1),
+            layout::beacon(&d.id, 3),
+            layout::beacon(&d.id, 4)
+        ]
+    );
+    assert!(metrics(&s).await.contains("eds_beacons_over_quota_total 1"));
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -162,6 +162,7 @@ pub fn router(gate: Arc<Gate>) -> axum::Router {
             max_chunk_bytes: 64 * 1024,
             max_blob_bytes: 1 << 20,
             out_of_order_hold_ms: 0,
+            beacons_per_device_per_hour: 1200,
         },
         started: std::time::Instant::now(),
         access: None,
