@@ -239,6 +239,20 @@ impl DirSource {
         let path = self.dir.join(name);
         let stem = name.rsplit_once('.').map_or(name, |(s, _)| s);
         let side = self.dir.join(format!("{stem}.pose.json"));
+        // Opening a FIFO would block the mission forever, a directory cannot be read: only
+        // regular files (links followed) are sweeps.
+        for (p, code) in [(&path, "bad_scan"), (&side, "bad_pose")] {
+            if let Some(kind) = not_regular(p) {
+                self.waiting.retain(|(n, _)| n != name);
+                return Some(Next::Refused(
+                    name.to_owned(),
+                    Refusal::new(
+                        code,
+                        format!("{}: a {kind}, not a regular file", p.display()),
+                    ),
+                ));
+            }
+        }
         let text = match std::fs::read(&side) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -278,6 +292,33 @@ impl DirSource {
             Err(r) => Next::Refused(name.to_owned(), r),
         })
     }
+}
+
+/// What `p` is when it exists and is not a regular file (after following links).
+fn not_regular(p: &Path) -> Option<&'static str> {
+    let m = std::fs::metadata(p).ok()?;
+    let t = m.file_type();
+    if t.is_file() {
+        return None;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_fifo() {
+            return Some("FIFO");
+        }
+        if t.is_socket() {
+            return Some("socket");
+        }
+        if t.is_block_device() || t.is_char_device() {
+            return Some("device");
+        }
+    }
+    Some(if t.is_dir() {
+        "directory"
+    } else {
+        "special file"
+    })
 }
 
 /// A name the source reads: `*.ply` / `*.pcd`, not hidden, not a temporary.
@@ -386,6 +427,35 @@ mod tests {
         f.orientation = None;
         f.frame = Some("world".into());
         assert!(f.pose("s").unwrap_err().reason.contains("\"world\""));
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_fifo_or_a_directory_named_like_a_sweep_is_refused_not_opened() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::create_dir(d.join("b.pcd")).unwrap();
+        let st = std::process::Command::new("mkfifo")
+            .arg(d.join("a.ply"))
+            .status()
+            .unwrap();
+        assert!(st.success());
+        let mut src = DirSource::new(d).unwrap();
+        let mut seen = Vec::new();
+        for _ in 0..2 {
+            match src.next(&|n: &str| seen.iter().any(|(s, _): &(String, String)| s == n)) {
+                Next::Refused(n, r) => {
+                    assert_eq!(r.code, "bad_scan");
+                    seen.push((n, r.reason));
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+        assert!(seen[0].1.contains("a FIFO, not a regular file"), "{seen:?}");
+        assert!(
+            seen[1].1.contains("a directory, not a regular file"),
+            "{seen:?}"
+        );
     }
 
     #[test]
