@@ -189,6 +189,8 @@ pub enum Want<'a> {
     AnyOf(&'a [String]),
     /// The metrics.
     Admin,
+    /// Nothing in particular: any valid, unrevoked token.
+    AnyToken,
 }
 
 /// The access file, re-read when it changes.
@@ -304,6 +306,7 @@ impl Access {
             Want::Admin => g.scopes.contains(&Scope::Admin),
             Want::Device(d) => grants_device(d),
             Want::AnyOf(ds) => ds.iter().any(|d| grants_device(d)),
+            Want::AnyToken => true,
         };
         if ok {
             Ok(g.name.clone())

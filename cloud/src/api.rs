@@ -280,11 +280,7 @@ async fn authorize(
                 // Unreferenced (or not a hash): the handler answers; a valid token is still
                 // required, so a stranger learns nothing.
                 None => access
-                    .check(auth.as_deref(), Want::AnyOf(&[]))
-                    .or_else(|d| match d {
-                        Denied::NotGranted(n) => Ok(n),
-                        other => Err(other),
-                    })
+                    .check(auth.as_deref(), Want::AnyToken)
                     .map_err(|d| (d, None)),
                 Some(devices) => access
                     .check(auth.as_deref(), Want::AnyOf(&devices))
