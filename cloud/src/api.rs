@@ -33,6 +33,9 @@ pub struct AppState {
     pub rate: Option<Arc<crate::rate::Limiter>>,
     /// Longest a request may take.
     pub request_timeout: std::time::Duration,
+    /// `[tls] require_client_cert`: every request but the health probes needs a valid client
+    /// certificate.
+    pub require_client_cert: bool,
 }
 
 /// Media type of record streams.
@@ -96,6 +99,10 @@ impl IntoResponse for AppError {
         if status == StatusCode::SERVICE_UNAVAILABLE {
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+        } else if status == StatusCode::TOO_MANY_REQUESTS {
+            // over_quota: pending uploads complete or expire; a minute is a fair wait.
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("60"));
         }
         resp
     }
@@ -152,6 +159,10 @@ pub fn app(state: AppState) -> Router {
         ))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
+            bind_client,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
             limit_rate,
         ))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
@@ -201,7 +212,7 @@ async fn limit_rate(
     let source = req
         .extensions()
         .get::<axum::extract::ConnectInfo<crate::conn::Peer>>()
-        .map(|c| c.0 .0.ip().to_string());
+        .map(|c| c.0.addr.ip().to_string());
     let device = path
         .strip_prefix("/v1/devices/")
         .and_then(|r| r.split('/').next())
@@ -237,6 +248,107 @@ async fn limit_rate(
     }
 }
 
+/// The TLS client identity of the connection ([`crate::tls`]), before any work: a refused
+/// certificate (`client_cert_invalid`), none where one is required (`client_cert_required`),
+/// and a device's writes over a connection authenticated as another device, or without one of
+/// the device's pinned certificates (`device_cert_mismatch`, `device_cert_required`), all 403.
+async fn bind_client(
+    State(s): State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    use crate::tls::ClientIdentity;
+    let path = req.uri().path();
+    if matches!(path, "/healthz" | "/readyz") {
+        return next.run(req).await;
+    }
+    let client = req
+        .extensions()
+        .get::<axum::extract::ConnectInfo<crate::conn::Peer>>()
+        .map(|c| c.0.client.clone())
+        .unwrap_or_default();
+    let forbidden = |code: &str, message: String| {
+        s.gate
+            .metrics
+            .inc(&format!("eds_client_cert_refused_total{{code=\"{code}\"}}"));
+        envelope(StatusCode::FORBIDDEN, code, message)
+    };
+    let registry = &s.gate.registry;
+    let cert_device = match &client {
+        ClientIdentity::Invalid(why) => {
+            return forbidden(
+                "client_cert_invalid",
+                format!("the connection's client certificate is refused: {why}"),
+            )
+        }
+        ClientIdentity::None if s.require_client_cert => {
+            return forbidden(
+                "client_cert_required",
+                "this service needs a client certificate issued by its client CA".into(),
+            )
+        }
+        ClientIdentity::None => None,
+        ClientIdentity::Cert(fp) => registry.device_of_cert(fp),
+    };
+    let write = !matches!(
+        *req.method(),
+        axum::http::Method::GET | axum::http::Method::HEAD
+    );
+    let device = path
+        .strip_prefix("/v1/devices/")
+        .and_then(|r| r.split('/').next())
+        .map(percent_decode);
+    if let (true, Some(device)) = (write, device) {
+        match cert_device {
+            Some(owner) if owner != device => {
+                return forbidden(
+                    "device_cert_mismatch",
+                    format!(
+                        "the connection is authenticated as device {owner:?}; this request is \
+                         for device {:?}",
+                        truncated(&device, MAX_ECHO_CHARS)
+                    ),
+                )
+            }
+            None if registry.has_pinned_cert(&device) => {
+                let (code, what) = match client {
+                    ClientIdentity::None => ("device_cert_required", "no client certificate"),
+                    _ => (
+                        "device_cert_mismatch",
+                        "a client certificate not pinned to it",
+                    ),
+                };
+                return forbidden(
+                    code,
+                    format!(
+                        "device {device:?} writes only over a connection with one of its \
+                         pinned client certificates (client_cert_sha256); this one has {what}"
+                    ),
+                );
+            }
+            _ => {}
+        }
+    }
+    next.run(req).await
+}
+
+/// The device a connection's client certificate is pinned to, if any.
+fn cert_device<'a>(
+    s: &'a AppState,
+    peer: &Option<axum::extract::ConnectInfo<crate::conn::Peer>>,
+) -> Option<&'a str> {
+    match peer.as_ref().map(|c| &c.0.client) {
+        Some(crate::tls::ClientIdentity::Cert(fp)) => s.gate.registry.device_of_cert(fp),
+        _ => None,
+    }
+}
+
+fn peer_of(req: &axum::extract::Request) -> Option<axum::extract::ConnectInfo<crate::conn::Peer>> {
+    req.extensions()
+        .get::<axum::extract::ConnectInfo<crate::conn::Peer>>()
+        .cloned()
+}
+
 /// Scoped read access ([`crate::access`]): every read route but the health probes needs a
 /// bearer token granting its device (or `admin` for `/metrics`); writes pass (the records'
 /// signatures authenticate them). A device the token does not grant answers exactly as an
@@ -268,6 +380,12 @@ async fn authorize(
         ["metrics"] => access
             .check(auth.as_deref(), Want::Admin)
             .map_err(|d| (d, None)),
+        ["v1", "devices", device, ..]
+            if cert_device(&s, &peer_of(&req)) == Some(&percent_decode(device)) =>
+        {
+            // A device reads its own chain with its client certificate, no token needed.
+            return next.run(req).await;
+        }
         ["v1", "devices", device, ..] => {
             let device = percent_decode(device);
             access
@@ -276,6 +394,13 @@ async fn authorize(
         }
         ["v1", "blobs", hash, ..] => {
             let owners = blob_owners(&s, hash).await;
+            // A device's client certificate grants its own blobs (and, like any valid
+            // token, the unreferenced answer).
+            if let Some(me) = cert_device(&s, &peer_of(&req)) {
+                if owners.as_ref().is_none_or(|o| o.iter().any(|d| d == me)) {
+                    return next.run(req).await;
+                }
+            }
             match owners {
                 // Unreferenced (or not a hash): the handler answers; a valid token is still
                 // required, so a stranger learns nothing.
@@ -608,14 +733,16 @@ const MIN_SALVAGE_BYTES: usize = 512;
 async fn put_chunk(
     State(s): State<AppState>,
     Path((hash, offset)): Path<(String, u64)>,
+    peer: Option<axum::Extension<axum::extract::ConnectInfo<crate::conn::Peer>>>,
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> ApiResult<Response> {
     let hash = parse_hash(&hash)?;
     let limit = s.limits.max_chunk_bytes;
+    let trusted = cert_device(&s, &peer.map(|e| e.0)).is_some();
     // Detached, so that the body is read to its end (or its cut) whatever the client does.
     let status = detached(&s, move |g| async move {
-        receive_chunk(&g, &hash, offset, body, limit).await
+        receive_chunk(&g, &hash, offset, body, limit, trusted).await
     })
     .await?;
     if crate::ack::wants_compact(&headers) {
@@ -634,6 +761,7 @@ async fn receive_chunk(
     offset: u64,
     body: axum::body::Body,
     limit: usize,
+    trusted: bool,
 ) -> Result<crate::blobs::BlobStatus, GateError> {
     use futures::StreamExt;
     let mut stream = body.into_data_stream();
@@ -650,7 +778,10 @@ async fn receive_chunk(
             Err(e) => {
                 let got = buf.len();
                 if got >= MIN_SALVAGE_BYTES {
-                    match g.put_chunk(hash, offset, Bytes::from(buf)).await {
+                    match g
+                        .put_chunk_from(hash, offset, Bytes::from(buf), trusted)
+                        .await
+                    {
                         Ok(_) => g
                             .metrics
                             .add("eds_blob_chunk_salvaged_bytes_total", got as u64),
@@ -664,7 +795,8 @@ async fn receive_chunk(
             }
         }
     }
-    g.put_chunk(hash, offset, Bytes::from(buf)).await
+    g.put_chunk_from(hash, offset, Bytes::from(buf), trusted)
+        .await
 }
 
 /// Largest body of a join request (a list of chunks).

@@ -101,6 +101,7 @@ pub async fn run(b: &IngestBench) -> anyhow::Result<IngestResult> {
             public_key: hex::encode(key.verifying_key().as_bytes()),
             status: "active".into(),
         }],
+        client_cert_sha256: Vec::new(),
     }])?;
     let gate = Arc::new(Gate::new(
         store.clone(),
@@ -117,6 +118,7 @@ pub async fn run(b: &IngestBench) -> anyhow::Result<IngestResult> {
         access: None,
         rate: None,
         request_timeout: std::time::Duration::from_secs(300),
+        require_client_cert: false,
     };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;

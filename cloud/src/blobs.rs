@@ -26,6 +26,79 @@ use crate::gate::{Gate, GateError};
 use crate::layout;
 use crate::store::ObjectClass;
 
+/// The caps on what chunk uploads (unauthenticated writes) may hold on this replica: blobs
+/// with chunks received but not complete (`limits.max_pending_uploads`), their bytes
+/// (`limits.max_pending_upload_bytes`), and per blob at most twice its length (the same range
+/// sent again with other bytes is stored beside the first, so a stranger could otherwise grow
+/// one upload without end). An upload untouched for [`PENDING_IDLE`] stops counting.
+#[derive(Debug)]
+pub struct PendingUploads {
+    max_uploads: usize,
+    max_bytes: u64,
+    pending: std::sync::Mutex<std::collections::HashMap<Hash, (u64, std::time::Instant)>>,
+}
+
+/// How long an upload that receives nothing keeps counting against the caps.
+pub const PENDING_IDLE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+impl PendingUploads {
+    /// Caps of `max_uploads` blobs and `max_bytes` bytes.
+    pub fn new(max_uploads: usize, max_bytes: u64) -> Self {
+        PendingUploads {
+            max_uploads,
+            max_bytes,
+            pending: std::sync::Mutex::new(std::collections::HashMap::new()),
+        }
+    }
+
+    /// Counts `len` more bytes for the upload of `hash` (a blob of `length` bytes), or says
+    /// which cap it would exceed.
+    pub fn admit(&self, hash: &Hash, length: u64, len: u64) -> Result<(), String> {
+        let now = std::time::Instant::now();
+        let mut p = self.pending.lock().unwrap_or_else(|e| e.into_inner());
+        p.retain(|_, (_, seen)| now.duration_since(*seen) < PENDING_IDLE);
+        let total: u64 = p.values().map(|(b, _)| *b).sum();
+        let held = p.get(hash).map(|(b, _)| *b);
+        if held.is_none() && p.len() >= self.max_uploads {
+            return Err(format!(
+                "{} blob uploads are pending on this server (limits.max_pending_uploads); \
+                 retry later",
+                p.len()
+            ));
+        }
+        if total.saturating_add(len) > self.max_bytes {
+            return Err(format!(
+                "{total} bytes of chunks are pending on this server \
+                 (limits.max_pending_upload_bytes); retry later"
+            ));
+        }
+        let held = held.unwrap_or(0);
+        if held.saturating_add(len) > length.saturating_mul(2).max(len) {
+            return Err(format!(
+                "blob {} already has {held} bytes of chunks for its {length} bytes (at most \
+                 twice its length are kept): join the chunks you sent",
+                hex::encode(hash)
+            ));
+        }
+        p.insert(*hash, (held + len, now));
+        Ok(())
+    }
+
+    /// The upload of `hash` is complete: it stops counting.
+    pub fn complete(&self, hash: &Hash) {
+        self.pending
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(hash);
+    }
+
+    /// Uploads and bytes pending now.
+    pub fn load(&self) -> (usize, u64) {
+        let p = self.pending.lock().unwrap_or_else(|e| e.into_inner());
+        (p.len(), p.values().map(|(b, _)| *b).sum())
+    }
+}
+
 /// What the server holds of a blob.
 #[derive(Debug, Clone, Serialize, PartialEq, Eq)]
 pub struct BlobStatus {
@@ -310,12 +383,26 @@ impl Gate {
         }
     }
 
-    /// Stores one chunk; completes the blob when every byte has arrived.
+    /// Stores one chunk; completes the blob when every byte has arrived. Under the pending
+    /// upload caps ([`PendingUploads`]).
     pub async fn put_chunk(
         &self,
         hash: &Hash,
         offset: u64,
         chunk: Bytes,
+    ) -> Result<BlobStatus, GateError> {
+        self.put_chunk_from(hash, offset, chunk, false).await
+    }
+
+    /// [`Gate::put_chunk`]; `trusted` (a connection authenticated as a registered device by
+    /// its client certificate) is not held to the pending upload caps, so that strangers
+    /// filling them cannot stop a device's upload.
+    pub async fn put_chunk_from(
+        &self,
+        hash: &Hash,
+        offset: u64,
+        chunk: Bytes,
+        trusted: bool,
     ) -> Result<BlobStatus, GateError> {
         let length = self.blob_length(hash).await?;
         if length > self.max_blob_bytes {
@@ -358,6 +445,12 @@ impl Gate {
         if self.store.exists(&layout::blob(hash)).await? {
             return Ok(Self::complete_status(hash, length));
         }
+        if !trusted {
+            if let Err(message) = self.uploads.admit(hash, length, len) {
+                self.metrics.inc("eds_blob_chunks_over_quota_total");
+                return Err(blob_err("over_quota", message));
+            }
+        }
         let chunk_hash = eds_shared::sign::blob_hash(&chunk);
         self.store
             .put_if_absent(
@@ -375,6 +468,7 @@ impl Gate {
             .put_if_absent(&layout::blob(hash), data, ObjectClass::Evidence)
             .await?;
         self.metrics.inc("eds_blobs_stored_total");
+        self.uploads.complete(hash);
         for (_, _, _, k) in self.chunks(hash).await? {
             self.store.delete_state(&k).await?;
         }
@@ -404,6 +498,26 @@ enum Joined {
 
 #[cfg(test)]
 mod tests {
+    use super::PendingUploads;
+
+    #[test]
+    fn pending_upload_caps() {
+        let caps = PendingUploads::new(2, 1000);
+        let (a, b, c) = ([1u8; 32], [2u8; 32], [3u8; 32]);
+        caps.admit(&a, 400, 300).unwrap();
+        caps.admit(&b, 400, 300).unwrap();
+        let e = caps.admit(&c, 400, 10).unwrap_err();
+        assert!(e.contains("max_pending_uploads"), "{e}");
+        let e = caps.admit(&a, 400, 600).unwrap_err();
+        assert!(e.contains("max_pending_upload_bytes"), "{e}");
+        caps.admit(&a, 400, 300).unwrap();
+        let e = caps.admit(&a, 400, 300).unwrap_err();
+        assert!(e.contains("twice its length"), "{e}");
+        caps.complete(&a);
+        assert_eq!(caps.load(), (1, 300));
+        caps.admit(&c, 400, 10).unwrap();
+    }
+
     #[test]
     fn ranges_merge() {
         assert_eq!(

@@ -47,6 +47,13 @@ pub struct Config {
     /// Abuse limits: request rates per client address and per device, request timeout.
     #[serde(default)]
     pub rate: crate::rate::RateConfig,
+    /// HTTPS (and client certificates); without it the service speaks plain HTTP, which it
+    /// accepts only on a loopback address unless `allow_plain_http`.
+    #[serde(default)]
+    pub tls: Option<crate::tls::TlsConfig>,
+    /// Serve plain HTTP on a non-loopback address: only behind a proxy that terminates TLS.
+    #[serde(default)]
+    pub allow_plain_http: bool,
 }
 
 /// `[access]`: the access file (hashed bearer tokens and their scopes, fleets).
@@ -124,6 +131,41 @@ pub struct Limits {
     /// are unauthenticated writes); the rest are answered `over_quota`.
     #[serde(default = "default_beacon_quota")]
     pub beacons_per_device_per_hour: u32,
+    /// Connections open at once; one more is closed at accept.
+    #[serde(default = "default_max_connections")]
+    pub max_connections: usize,
+    /// Longest wait, in seconds, for a request's header section (slow clients are cut off).
+    #[serde(default = "default_header_timeout")]
+    pub header_timeout_secs: u64,
+    /// Most bytes of a request's header section (request line included): what a connection
+    /// buffers before its body, whose size the other limits bound.
+    #[serde(default = "default_header_bytes")]
+    pub max_header_bytes: usize,
+    /// Blob upload sessions (blobs with chunks received but not yet joined) at once, all
+    /// devices together; a chunk of a new blob beyond them is answered `over_quota`.
+    #[serde(default = "default_pending_uploads")]
+    pub max_pending_uploads: usize,
+    /// Bytes of chunks of blobs not yet joined, all uploads together; a chunk beyond them is
+    /// answered `over_quota`.
+    #[serde(default = "default_pending_bytes")]
+    pub max_pending_upload_bytes: u64,
+}
+
+fn default_max_connections() -> usize {
+    1024
+}
+fn default_header_timeout() -> u64 {
+    10
+}
+fn default_header_bytes() -> usize {
+    // The 65 534-byte request target hyper can represent, and room for the headers.
+    128 * 1024
+}
+fn default_pending_uploads() -> usize {
+    256
+}
+fn default_pending_bytes() -> u64 {
+    4 << 30
 }
 
 fn default_beacon_quota() -> u32 {
@@ -139,6 +181,11 @@ impl Default for Limits {
             max_blob_bytes: default_blob_bytes(),
             out_of_order_hold_ms: default_hold_ms(),
             beacons_per_device_per_hour: default_beacon_quota(),
+            max_connections: default_max_connections(),
+            header_timeout_secs: default_header_timeout(),
+            max_header_bytes: default_header_bytes(),
+            max_pending_uploads: default_pending_uploads(),
+            max_pending_upload_bytes: default_pending_bytes(),
         }
     }
 }
@@ -151,6 +198,11 @@ pub struct DeviceConfig {
     pub id: String,
     /// Its keys.
     pub keys: Vec<DeviceKey>,
+    /// SHA-256 (hex) of the DER encoding of each client certificate the device may connect
+    /// with (`[tls] client_ca`): when set, the device's writes are accepted only over a
+    /// connection authenticated with one of them.
+    #[serde(default)]
+    pub client_cert_sha256: Vec<String>,
 }
 
 /// A device key.
@@ -191,6 +243,23 @@ pub struct MqttConfig {
     /// Client id.
     #[serde(default = "default_client_id")]
     pub client_id: String,
+    /// PEM file of the CA that issued the broker's certificate: connects over TLS (MQTTS,
+    /// usually port 8883) and verifies the broker against it.
+    #[serde(default)]
+    pub tls_ca: Option<PathBuf>,
+    /// PEM file of a client certificate for the broker (with `tls_ca`; needs `client_key`).
+    #[serde(default)]
+    pub client_cert: Option<PathBuf>,
+    /// PEM file of the client certificate's key.
+    #[serde(default)]
+    pub client_key: Option<PathBuf>,
+    /// User name for the broker.
+    #[serde(default)]
+    pub username: Option<String>,
+    /// A file holding the broker password on its first line (needs `username`; never the
+    /// password itself in the config).
+    #[serde(default)]
+    pub password_file: Option<PathBuf>,
 }
 
 /// SQS queue.

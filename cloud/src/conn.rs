@@ -35,16 +35,26 @@ impl axum::serve::Listener for EnvelopeListener {
     }
 }
 
-/// The client address of a connection, for the per-source rate limit
-/// (`into_make_service_with_connect_info::<Peer>()`).
-#[derive(Debug, Clone, Copy)]
-pub struct Peer(pub std::net::SocketAddr);
+/// Who is at the other end of a connection: its address (the per-source rate limit) and its
+/// TLS client identity (the device binding, [`crate::tls`]). Set on every request by
+/// [`crate::listen::serve`], or by `into_make_service_with_connect_info::<Peer>()` over an
+/// [`EnvelopeListener`] (plain TCP, no client identity).
+#[derive(Debug, Clone)]
+pub struct Peer {
+    /// The client's address.
+    pub addr: std::net::SocketAddr,
+    /// Its TLS client certificate, judged.
+    pub client: crate::tls::ClientIdentity,
+}
 
 impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, EnvelopeListener>>
     for Peer
 {
     fn connect_info(stream: axum::serve::IncomingStream<'_, EnvelopeListener>) -> Self {
-        Peer(*stream.remote_addr())
+        Peer {
+            addr: *stream.remote_addr(),
+            client: crate::tls::ClientIdentity::None,
+        }
     }
 }
 

@@ -165,6 +165,7 @@ impl GateError {
             }
             GateError::Blob { code, .. } if *code == "chunk_cut" => 400,
             GateError::Blob { code, .. } if *code == "blob_not_referenced" => 409,
+            GateError::Blob { code, .. } if *code == "over_quota" => 429,
             GateError::Blob { .. } => 422,
             GateError::Uplink { code, .. } => match *code {
                 "truncated" | "trailing_bytes" | "malformed" => 400,
@@ -296,6 +297,8 @@ pub struct Gate {
     pub(crate) beacon_quota: u32,
     /// Per device: the start of its current hour and the beacons stored in it (this replica).
     pub(crate) beacon_counts: std::sync::Mutex<HashMap<String, (std::time::Instant, u32)>>,
+    /// Caps on pending chunk uploads (`limits.max_pending_uploads`, `…_bytes`).
+    pub(crate) uploads: crate::blobs::PendingUploads,
 }
 
 /// Shortest spacing of two runs of [`Gate::recover_all_effects`] (it is reachable without
@@ -330,7 +333,14 @@ impl Gate {
             recover_all: Mutex::new(None),
             beacon_quota: u32::MAX,
             beacon_counts: std::sync::Mutex::new(HashMap::new()),
+            uploads: crate::blobs::PendingUploads::new(usize::MAX, u64::MAX),
         }
+    }
+
+    /// Caps the chunk uploads pending on this replica ([`crate::blobs::PendingUploads`]).
+    pub fn with_upload_caps(mut self, max_uploads: usize, max_bytes: u64) -> Self {
+        self.uploads = crate::blobs::PendingUploads::new(max_uploads, max_bytes);
+        self
     }
 
     /// Stores at most `n` beacons per device per hour that no stored record authenticates

@@ -9,7 +9,9 @@
 //! - [`receipts`]: checkpoint countersigning (receipts) and inclusion proofs.
 //! - [`export`]: record ranges and evidence bundles.
 //! - [`api`]: the axum router ([`ack`]: its compact binary acknowledgements); [`server`]:
-//!   wiring and `serve`.
+//!   wiring and `serve`; [`listen`]: the accept loop and its connection limits, [`tls`]: HTTPS,
+//!   certificate reload and client identities; [`conn`]: the connection's peer and error
+//!   envelope; [`access`]: scoped read tokens; [`rate`]: abuse limits.
 //! - [`layout`]: object key layout; [`store`]: S3 Object Lock and local WORM backends.
 //! - [`flags`]: durable outbox, MQTT and SQS sinks; [`metrics`]: Prometheus text.
 //! - [`bench`]: `eds-cloud bench ingest`.
@@ -28,9 +30,11 @@ pub mod flags;
 pub mod frames;
 pub mod gate;
 pub mod layout;
+pub mod listen;
 pub mod metrics;
 pub mod rate;
 pub mod receipts;
 pub mod registry;
 pub mod server;
 pub mod store;
+pub mod tls;

@@ -33,6 +33,10 @@ pub enum RegistryError {
 #[derive(Debug, Clone, Default)]
 pub struct Registry {
     devices: BTreeMap<String, Vec<(VerifyingKey, KeyStatus)>>,
+    /// Pinned client certificates (SHA-256 of the DER) → their device.
+    certs: BTreeMap<[u8; 32], String>,
+    /// Devices with at least one pinned client certificate.
+    pinned: std::collections::BTreeSet<String>,
 }
 
 #[derive(Deserialize)]
@@ -64,6 +68,24 @@ impl Registry {
                 reason,
             };
             DeviceId::new(d.id.clone()).map_err(|e| bad(e.to_string()))?;
+            for h in &d.client_cert_sha256 {
+                let fp: [u8; 32] = hex::decode(h.trim())
+                    .ok()
+                    .and_then(|b| b.try_into().ok())
+                    .ok_or_else(|| {
+                        bad(format!(
+                            "client_cert_sha256 {h:?} is not 64 hex digits (the SHA-256 of \
+                             the certificate's DER encoding)"
+                        ))
+                    })?;
+                if let Some(other) = self.certs.get(&fp).filter(|o| **o != d.id) {
+                    return Err(bad(format!(
+                        "client_cert_sha256 {h} is already pinned to device {other:?}"
+                    )));
+                }
+                self.certs.insert(fp, d.id.clone());
+                self.pinned.insert(d.id.clone());
+            }
             let entry = self.devices.entry(d.id.clone()).or_default();
             for k in &d.keys {
                 let key = parse_public_key(&k.public_key).map_err(|e| bad(e.to_string()))?;
@@ -115,6 +137,16 @@ impl Registry {
     /// The registered device ids, in byte order.
     pub fn devices(&self) -> impl Iterator<Item = &str> {
         self.devices.keys().map(String::as_str)
+    }
+
+    /// The device a pinned client certificate belongs to.
+    pub fn device_of_cert(&self, sha256: &[u8; 32]) -> Option<&str> {
+        self.certs.get(sha256).map(String::as_str)
+    }
+
+    /// Whether the device has pinned client certificates (its writes then need one).
+    pub fn has_pinned_cert(&self, device: &str) -> bool {
+        self.pinned.contains(device)
     }
 
     /// Number of devices.

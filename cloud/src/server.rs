@@ -86,7 +86,9 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
         config.cloud_name
     );
     let cloud_key = load_or_create_key(&config.cloud_key)?;
-    let sinks = sinks_from_config(&config.flags).await;
+    let sinks = sinks_from_config(&config.flags)
+        .await
+        .map_err(anyhow::Error::msg)?;
     check_sinks(&sinks)
         .await
         .context("flag sink misconfigured (see [flags] in the configuration)")?;
@@ -115,6 +117,10 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
         .with_max_blob_bytes(config.limits.max_blob_bytes)
         .with_out_of_order_hold(Duration::from_millis(config.limits.out_of_order_hold_ms))
         .with_beacon_quota(config.limits.beacons_per_device_per_hour)
+        .with_upload_caps(
+            config.limits.max_pending_uploads,
+            config.limits.max_pending_upload_bytes,
+        )
         .with_cloud_previous_keys(previous_keys),
     );
     config.rate.check().map_err(anyhow::Error::msg)?;
@@ -140,13 +146,39 @@ pub async fn build(config: &Config) -> anyhow::Result<Service> {
             access,
             rate: Some(Arc::new(crate::rate::Limiter::new(&config.rate))),
             request_timeout: Duration::from_secs(config.rate.request_timeout_secs),
+            require_client_cert: config.tls.as_ref().is_some_and(|t| t.require_client_cert),
         },
         outbox,
     })
 }
 
-/// Serves until Ctrl-C or SIGTERM.
+/// Serves until Ctrl-C or SIGTERM: HTTPS with `[tls]`; plain HTTP otherwise, on a loopback
+/// address only unless `allow_plain_http`.
 pub async fn serve(config: Config) -> anyhow::Result<()> {
+    let tls = match &config.tls {
+        Some(t) => Some(crate::tls::Tls::load(t).map_err(anyhow::Error::msg)?),
+        None if config.listen.ip().is_loopback() => {
+            tracing::warn!(
+                listen = %config.listen,
+                "serving plain HTTP: loopback development only; configure [tls] (cert, key) \
+                 to serve devices and regulators"
+            );
+            None
+        }
+        None if config.allow_plain_http => {
+            tracing::warn!(
+                listen = %config.listen,
+                "serving plain HTTP on a non-loopback address (allow_plain_http): only behind \
+                 a proxy that terminates TLS"
+            );
+            None
+        }
+        None => anyhow::bail!(
+            "listen = {}: plain HTTP is served on a loopback address only; configure [tls] \
+             (cert, key), or set allow_plain_http = true behind a proxy that terminates TLS",
+            config.listen
+        ),
+    };
     let service = build(&config).await?;
     if !service.outbox.sinks().is_empty() {
         service
@@ -158,18 +190,24 @@ pub async fn serve(config: Config) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("binding {}", config.listen))?;
     let addr = listener.local_addr()?;
-    tracing::info!(%addr, store = service.state.gate.store().backend(), "eds-cloud listening");
+    let metrics = service.state.gate.metrics.clone();
+    if let Some(t) = &tls {
+        t.spawn_reloader(metrics.clone());
+    }
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    tracing::info!(%addr, scheme, store = service.state.gate.store().backend(), "eds-cloud listening");
     {
         // Not println!: a closed stdout must not stop the service.
         use std::io::Write as _;
-        let _ = writeln!(std::io::stdout(), "listening on http://{addr}");
+        let _ = writeln!(std::io::stdout(), "listening on {scheme}://{addr}");
     }
-    axum::serve(
-        crate::conn::EnvelopeListener(listener),
-        app(service.state).into_make_service_with_connect_info::<crate::conn::Peer>(),
-    )
-    .with_graceful_shutdown(shutdown())
-    .await?;
+    let options = crate::listen::ServeOptions {
+        tls,
+        max_connections: config.limits.max_connections,
+        header_timeout: Duration::from_secs(config.limits.header_timeout_secs.max(1)),
+        max_header_bytes: config.limits.max_header_bytes,
+    };
+    crate::listen::serve(listener, app(service.state), options, metrics, shutdown()).await?;
     Ok(())
 }
 

@@ -51,6 +51,7 @@ async fn serve(devices: &[eds_cloud::config::DeviceConfig]) -> (SocketAddr, temp
         access: None,
         rate: None,
         request_timeout: std::time::Duration::from_secs(300),
+        require_client_cert: false,
     });
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();

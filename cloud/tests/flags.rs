@@ -372,6 +372,11 @@ fn mqtt_config(host: &str, port: u16) -> MqttConfig {
         host: host.to_owned(),
         port,
         client_id: unique("eds-cloud-test"),
+        tls_ca: None,
+        client_cert: None,
+        client_key: None,
+        username: None,
+        password_file: None,
     }
 }
 
@@ -397,7 +402,7 @@ async fn enqueued_flag_reaches_mqtt_subscriber_and_sqs_queue() {
     let dir = tempfile::tempdir().unwrap();
     let store = open_store(dir.path());
 
-    let mqtt = Arc::new(MqttSink::new(&mqtt_config(&mqtt_host, mqtt_port)));
+    let mqtt = Arc::new(MqttSink::new(&mqtt_config(&mqtt_host, mqtt_port)).unwrap());
     assert!(
         mqtt.wait_connected(Duration::from_secs(10)).await,
         "{mqtt:?}"
@@ -479,10 +484,13 @@ async fn broker_outage_delays_mqtt_only_and_sqs_is_sent_once() {
     let mut broker = PrivateBroker::new(dir.path());
     broker.start();
 
-    let mqtt = Arc::new(MqttSink::with_ack_timeout(
-        &mqtt_config("127.0.0.1", broker.port),
-        Duration::from_secs(3),
-    ));
+    let mqtt = Arc::new(
+        MqttSink::with_ack_timeout(
+            &mqtt_config("127.0.0.1", broker.port),
+            Duration::from_secs(3),
+        )
+        .unwrap(),
+    );
     assert!(
         mqtt.wait_connected(Duration::from_secs(10)).await,
         "{mqtt:?}"
@@ -604,7 +612,7 @@ async fn mqtt_sink_waits_for_a_late_broker_and_acks_every_publish_of_a_burst() {
     let dir = tempfile::tempdir().unwrap();
     let mut broker = PrivateBroker::new(dir.path());
     // The sink starts before its broker exists.
-    let mqtt = Arc::new(MqttSink::new(&mqtt_config("127.0.0.1", broker.port)));
+    let mqtt = Arc::new(MqttSink::new(&mqtt_config("127.0.0.1", broker.port)).unwrap());
     let e = mqtt.publish(&flag_event("dev-late", 0)).await.unwrap_err();
     assert!(matches!(e, SinkError::NotConnected(_)), "{e}");
     assert!(!mqtt.wait_connected(Duration::from_millis(300)).await);
@@ -648,7 +656,8 @@ async fn mqtt_publish_is_ok_only_once_the_broker_acked() {
     let mqtt = MqttSink::with_ack_timeout(
         &mqtt_config("127.0.0.1", broker.port),
         Duration::from_millis(1500),
-    );
+    )
+    .unwrap();
     assert!(
         mqtt.wait_connected(Duration::from_secs(10)).await,
         "{mqtt:?}"

@@ -323,6 +323,7 @@ async fn flag_frame_after_a_rotation_is_signed_by_the_new_key_only() {
             public_key: hex::encode(old_key.verifying_key().as_bytes()),
             status: "active".into(),
         }],
+        client_cert_sha256: Vec::new(),
     }]);
     // Before the rotation record is stored, the cloud does not know the new key.
     let (status, v) = post_frame(&s, &d.id, frame_of(&flag, &new_key)).await;

@@ -70,6 +70,7 @@ async fn ingest_answers_every_chain_vector_like_eds_verify() {
             &[DeviceConfig {
                 id: "vessel-01".into(),
                 keys,
+                client_cert_sha256: Vec::new(),
             }],
         );
         let app = router(gate);

@@ -18,5 +18,6 @@ pub mod keys;
 pub mod merkle;
 pub mod note_sig;
 pub mod sign;
+pub mod tls;
 
 pub use eds_proto as proto;

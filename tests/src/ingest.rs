@@ -309,6 +309,11 @@ impl Cloud {
         }
     }
 
+    /// The service's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().map_or(0, Child::id)
+    }
+
     /// SIGKILLs the service and reaps it.
     pub fn kill(&mut self) {
         if let Some(mut c) = self.child.take() {

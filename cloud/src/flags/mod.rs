@@ -235,13 +235,16 @@ pub async fn check_sinks(sinks: &[Arc<dyn FlagSink>]) -> Result<(), SinkError> {
 /// The sinks that `config` enables (MQTT first: it is the live path), ready to hand to
 /// [`Outbox::new`]. Must be called inside a Tokio runtime (the MQTT sink spawns its
 /// connection task). The SQS sink takes credentials from the usual AWS chain.
-pub async fn sinks_from_config(config: &FlagsConfig) -> Vec<Arc<dyn FlagSink>> {
+/// The error names the `[flags.mqtt]` setting that is wrong (a TLS or password file).
+pub async fn sinks_from_config(config: &FlagsConfig) -> Result<Vec<Arc<dyn FlagSink>>, String> {
     let mut sinks: Vec<Arc<dyn FlagSink>> = Vec::new();
     if let Some(m) = &config.mqtt {
-        sinks.push(Arc::new(MqttSink::new(m)));
+        sinks.push(Arc::new(
+            MqttSink::new(m).map_err(|e| format!("[flags.mqtt] {e}"))?,
+        ));
     }
     if let Some(s) = &config.sqs {
         sinks.push(Arc::new(SqsSink::new(s).await));
     }
-    sinks
+    Ok(sinks)
 }

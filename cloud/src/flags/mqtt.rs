@@ -86,18 +86,65 @@ impl MqttSink {
     /// Starts the connection task (inside a Tokio runtime) with [`DEFAULT_ACK_TIMEOUT`]. It
     /// connects in the background: until it has, `publish` fails with
     /// [`SinkError::NotConnected`]; see [`MqttSink::wait_connected`].
-    pub fn new(config: &MqttConfig) -> MqttSink {
+    ///
+    /// With `tls_ca` it connects over TLS (and presents `client_cert` when set); with
+    /// `username` it authenticates with the password of `password_file`. The error names the
+    /// setting whose file is unusable.
+    pub fn new(config: &MqttConfig) -> Result<MqttSink, String> {
         Self::with_ack_timeout(config, DEFAULT_ACK_TIMEOUT)
     }
 
     /// Like [`MqttSink::new`] with another PUBACK timeout.
-    pub fn with_ack_timeout(config: &MqttConfig, ack_timeout: Duration) -> MqttSink {
+    pub fn with_ack_timeout(
+        config: &MqttConfig,
+        ack_timeout: Duration,
+    ) -> Result<MqttSink, String> {
         let mut options = MqttOptions::new(&config.client_id, &config.host, config.port);
         options
             .set_keep_alive(KEEP_ALIVE)
             .set_clean_session(true)
             .set_inflight(INFLIGHT)
             .set_max_packet_size(MAX_PACKET, MAX_PACKET);
+        match (&config.tls_ca, &config.client_cert) {
+            (Some(ca), _) => {
+                let tls = eds_shared::tls::client_config(
+                    &eds_shared::tls::ClientTls {
+                        ca_file: Some(ca.clone()),
+                        client_cert: config.client_cert.clone(),
+                        client_key: config.client_key.clone(),
+                    },
+                    rustls::RootCertStore::empty,
+                )
+                .map_err(|e| format!("TLS (tls_ca, client_cert, client_key): {e}"))?;
+                options.set_transport(rumqttc::Transport::tls_with_config(
+                    rumqttc::TlsConfiguration::Rustls(tls),
+                ));
+            }
+            (None, Some(_)) => return Err("client_cert needs tls_ca".into()),
+            (None, None) if config.client_key.is_some() => {
+                return Err("client_key needs tls_ca and client_cert".into())
+            }
+            (None, None) => {}
+        }
+        match (&config.username, &config.password_file) {
+            (Some(user), Some(file)) => {
+                let text = std::fs::read_to_string(file)
+                    .map_err(|e| format!("password_file {}: {e}", file.display()))?;
+                let password = text.lines().next().unwrap_or("").trim_end();
+                if password.is_empty() {
+                    return Err(format!(
+                        "password_file {}: expected the password on its first line",
+                        file.display()
+                    ));
+                }
+                options.set_credentials(user, password);
+            }
+            (Some(user), None) => {
+                options.set_credentials(user, "");
+            }
+            (None, Some(_)) => return Err("password_file needs username".into()),
+            (None, None) => {}
+        }
         let (client, eventloop) = AsyncClient::new(options, REQUEST_CAPACITY);
         let (connected, _) = watch::channel(false);
         let shared = Arc::new(Shared {
@@ -106,13 +153,13 @@ impl MqttSink {
         });
         let broker = format!("{}:{}", config.host, config.port);
         let task = tokio::spawn(drive(eventloop, shared.clone(), broker.clone()));
-        MqttSink {
+        Ok(MqttSink {
             client,
             shared,
             ack_timeout,
             broker,
             task,
-        }
+        })
     }
 
     /// Whether the sink has a connection to the broker right now.

@@ -113,6 +113,7 @@ impl Device {
                 public_key: self.pubkey_hex(),
                 status: status.into(),
             }],
+            client_cert_sha256: Vec::new(),
         }
     }
 }
@@ -163,10 +164,12 @@ pub fn router(gate: Arc<Gate>) -> axum::Router {
             max_blob_bytes: 1 << 20,
             out_of_order_hold_ms: 0,
             beacons_per_device_per_hour: 1200,
+            ..Limits::default()
         },
         started: std::time::Instant::now(),
         access: None,
         rate: None,
         request_timeout: std::time::Duration::from_secs(300),
+        require_client_cert: false,
     })
 }

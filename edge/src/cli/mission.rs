@@ -286,6 +286,9 @@ fn read_mission(path: &Path) -> Result<Loaded> {
     if let Some(s) = sync.as_mut() {
         s.link_file = s.link_file.as_deref().map(rel);
         s.token_file = s.token_file.as_deref().map(rel);
+        s.ca_file = s.ca_file.as_deref().map(rel);
+        s.client_cert = s.client_cert.as_deref().map(rel);
+        s.client_key = s.client_key.as_deref().map(rel);
         s.key = Some(s.key.as_deref().map_or_else(|| key_path.clone(), rel));
     }
     Ok(Loaded {

@@ -37,9 +37,38 @@ pub struct PushArgs {
     /// A file holding a bearer token for the ingest's read routes (its scoped access).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: TlsArgs,
     /// Print one JSON object (the summary, or the error) instead of progress lines.
     #[arg(long)]
     json: bool,
+}
+
+/// TLS to the ingest: `--ca-file`, `--client-cert`, `--client-key` (of `eds push` and
+/// `eds sync`).
+#[derive(Debug, Default, clap::Args)]
+pub struct TlsArgs {
+    /// PEM file of the CA certificate(s) to trust for an https:// URL instead of the public
+    /// web roots (the ingest's own CA).
+    #[arg(long)]
+    pub ca_file: Option<PathBuf>,
+    /// PEM file of the device's client certificate (mutual TLS; needs --client-key).
+    #[arg(long, requires = "client_key")]
+    pub client_cert: Option<PathBuf>,
+    /// PEM file of the client certificate's private key.
+    #[arg(long, requires = "client_cert")]
+    pub client_key: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    /// The settings these flags give.
+    pub fn settings(&self) -> eds_shared::tls::ClientTls {
+        eds_shared::tls::ClientTls {
+            ca_file: self.ca_file.clone(),
+            client_cert: self.client_cert.clone(),
+            client_key: self.client_key.clone(),
+        }
+    }
 }
 
 pub fn run(a: PushArgs) -> Result<ExitCode> {
@@ -50,10 +79,13 @@ pub fn run(a: PushArgs) -> Result<ExitCode> {
         ),
         None => None,
     };
+    let tls = eds_edge::push::client::tls_config(&a.tls.settings())
+        .map_err(|e| anyhow::anyhow!("TLS (--ca-file, --client-cert, --client-key): {e}"))?;
     let client = Client::new(
         &a.url,
         ClientOptions {
             bearer,
+            tls,
             ..ClientOptions::default()
         },
     )?;

@@ -83,6 +83,8 @@ struct SyncRunArgs {
     /// A file holding a bearer token for the ingest's read routes (its scoped access).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: super::push::TlsArgs,
     /// The cloud's public key (hex; repeatable): receipts countersigned by another key are
     /// refused and not stored.
     #[arg(long = "cloud-pubkey")]
@@ -154,6 +156,9 @@ pub(super) struct SyncFile {
     pub(super) link_file: Option<PathBuf>,
     pub(super) link_url: Option<String>,
     pub(super) token_file: Option<PathBuf>,
+    pub(super) ca_file: Option<PathBuf>,
+    pub(super) client_cert: Option<PathBuf>,
+    pub(super) client_key: Option<PathBuf>,
     workers: Option<u32>,
     batch_records: Option<u32>,
     acks: Option<Acks>,
@@ -190,6 +195,15 @@ fn sync(a: SyncRunArgs) -> Result<ExitCode> {
     }
     if a.token_file.is_some() {
         file.token_file = a.token_file.clone();
+    }
+    for (flag, value) in [
+        (&a.tls.ca_file, &mut file.ca_file),
+        (&a.tls.client_cert, &mut file.client_cert),
+        (&a.tls.client_key, &mut file.client_key),
+    ] {
+        if flag.is_some() {
+            value.clone_from(flag);
+        }
     }
     file.cloud_pubkeys.extend(a.cloud_pubkeys.iter().cloned());
     file.workers = a.workers.or(file.workers);
@@ -291,6 +305,12 @@ pub(super) fn sync_options(
                 .map_err(|e| anyhow::anyhow!("{what}: token_file {e}"))?,
         );
     }
+    options.tls = eds_edge::push::client::tls_config(&eds_shared::tls::ClientTls {
+        ca_file: file.ca_file,
+        client_cert: file.client_cert,
+        client_key: file.client_key,
+    })
+    .map_err(|e| anyhow::anyhow!("{what}: TLS (ca_file, client_cert, client_key): {e}"))?;
     options.trusted_cloud_keys = super::push::parse_cloud_keys(&file.cloud_pubkeys)?;
     options.workers = file.workers.unwrap_or(2).clamp(2, 64) as usize;
     options.max_batch_records = file.batch_records.unwrap_or(500).max(1) as usize;

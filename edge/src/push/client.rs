@@ -9,6 +9,7 @@
 //! `{"error": {"code", "message", "index", "sequence"}}`.
 
 use std::io::Read;
+use std::sync::Arc;
 use std::time::Duration;
 
 use eds_proto::record::Hash;
@@ -64,6 +65,23 @@ pub struct ClientOptions {
     /// A bearer token sent with every request (`Authorization: Bearer …`): the ingest's read
     /// routes need one when it has scoped access configured (docs/api.md § Access).
     pub bearer: Option<String>,
+    /// TLS: the CA to trust and the client certificate (`--ca-file`, `--client-cert`,
+    /// `--client-key`; [`tls_config`]); `None`: the public web roots, no client certificate.
+    pub tls: Option<Arc<rustls::ClientConfig>>,
+}
+
+/// The rustls configuration of `tls` (CA file, client certificate and key), `None` when
+/// nothing is set; the error names the file.
+pub fn tls_config(
+    tls: &eds_shared::tls::ClientTls,
+) -> Result<Option<Arc<rustls::ClientConfig>>, String> {
+    if tls.is_empty() {
+        return Ok(None);
+    }
+    eds_shared::tls::client_config(tls, || {
+        rustls::RootCertStore::from_iter(webpki_roots::TLS_SERVER_ROOTS.iter().cloned())
+    })
+    .map(Some)
 }
 
 impl Default for ClientOptions {
@@ -74,6 +92,7 @@ impl Default for ClientOptions {
             read_timeout: Duration::from_secs(120),
             compact_acks: false,
             bearer: None,
+            tls: None,
         }
     }
 }
@@ -582,12 +601,15 @@ impl Client {
         if rest.is_empty() || rest.starts_with('/') {
             return Err(invalid("no host"));
         }
-        let agent = ureq::AgentBuilder::new()
+        let mut agent = ureq::AgentBuilder::new()
             .timeout_connect(options.connect_timeout)
             .timeout_read(options.read_timeout)
             .timeout_write(options.read_timeout)
-            .user_agent(concat!("eds/", env!("CARGO_PKG_VERSION")))
-            .build();
+            .user_agent(concat!("eds/", env!("CARGO_PKG_VERSION")));
+        if let Some(tls) = &options.tls {
+            agent = agent.tls_config(tls.clone());
+        }
+        let agent = agent.build();
         Ok(Client {
             agent,
             base,

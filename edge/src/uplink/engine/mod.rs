@@ -124,6 +124,8 @@ pub struct SyncOptions {
     pub acks: AckMode,
     /// Bearer token for the ingest's read routes (head, blob status) under scoped access.
     pub token: Option<String>,
+    /// TLS: CA and client certificate ([`crate::push::client::tls_config`]).
+    pub tls: Option<Arc<rustls::ClientConfig>>,
 }
 
 /// How the cloud acknowledges record batches and chunks (docs/formats.md §3.1–3.2).
@@ -178,6 +180,7 @@ impl SyncOptions {
             trusted_cloud_keys: Vec::new(),
             acks: AckMode::Auto,
             token: None,
+            tls: None,
         }
     }
 }
@@ -253,6 +256,7 @@ impl Engine {
                         ..HttpRetry::default()
                     },
                     bearer: options.token.clone(),
+                    tls: options.tls.clone(),
                     ..o
                 },
             )
