@@ -94,8 +94,11 @@ configs:
       log_dest stdout
   eds-cloud-toml:
     # docs/api.md § Configuration. Add the fleet's devices under [[devices]].
+    # Development: plain HTTP inside the compose network, published on 127.0.0.1 only. For
+    # devices and regulators, use [tls] and [access] as in infra/eds-cloud.example.toml.
     content: |
       listen = "0.0.0.0:8080"
+      allow_plain_http = true
       cloud_key = "/var/lib/eds-cloud/cloud.key"
 
       [store]

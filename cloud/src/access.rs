@@ -5,7 +5,9 @@
 //! the device: `device:<id>:read`, `fleet:<name>:read` (the fleets are listed in the same
 //! file), or `admin` (everything, and `/metrics`). A device the token does not grant is
 //! answered exactly as an unregistered one (404 `unknown_device`), so device ids do not leak;
-//! a blob only the ungranted devices reference answers 404 `blob_not_found`.
+//! a blob only the ungranted devices reference answers as an unreferenced one (409
+//! `blob_not_referenced`). A connection authenticated by a device's pinned client certificate
+//! reads that device's chain and blobs without a token (api.rs `authorize`).
 //!
 //! The access file (TOML, `[access] file`) holds only SHA-256 hashes of the tokens, never a
 //! token in clear (`eds-cloud token` makes one and prints its entry). It is re-read when its

@@ -221,12 +221,23 @@ async fn limit_rate(
         (Some(b), Some(ip)) => b.take(&ip, now).map_err(|w| ("source", w, ip)),
         _ => Ok(()),
     }
-    .and_then(|()| match (&rate.device, device) {
-        (Some(b), Some(d)) => b.take(&d, now).map_err(|w| ("device", w, d)),
+    // A device's bucket is checked first and charged only for requests that were its own
+    // (accepted: a verified write, a granted read), so that a stranger's refused requests
+    // naming the device cannot drain it; the stranger's own address bucket bounds those.
+    .and_then(|()| match (&rate.device, &device) {
+        (Some(b), Some(d)) => b.check(d, now).map_err(|w| ("device", w, d.clone())),
         _ => Ok(()),
     });
     match verdict {
-        Ok(()) => next.run(req).await,
+        Ok(()) => {
+            let resp = next.run(req).await;
+            if let (Some(b), Some(d)) = (&rate.device, &device) {
+                if resp.status().is_success() {
+                    b.charge(d);
+                }
+            }
+            resp
+        }
         Err((scope, wait, who)) => {
             s.gate
                 .metrics

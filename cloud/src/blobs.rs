@@ -504,14 +504,13 @@ mod tests {
     fn pending_upload_caps() {
         let caps = PendingUploads::new(2, 1000);
         let (a, b, c) = ([1u8; 32], [2u8; 32], [3u8; 32]);
-        caps.admit(&a, 400, 300).unwrap();
+        caps.admit(&a, 200, 300).unwrap();
         caps.admit(&b, 400, 300).unwrap();
         let e = caps.admit(&c, 400, 10).unwrap_err();
         assert!(e.contains("max_pending_uploads"), "{e}");
-        let e = caps.admit(&a, 400, 600).unwrap_err();
+        let e = caps.admit(&a, 200, 600).unwrap_err();
         assert!(e.contains("max_pending_upload_bytes"), "{e}");
-        caps.admit(&a, 400, 300).unwrap();
-        let e = caps.admit(&a, 400, 300).unwrap_err();
+        let e = caps.admit(&a, 200, 150).unwrap_err();
         assert!(e.contains("twice its length"), "{e}");
         caps.complete(&a);
         assert_eq!(caps.load(), (1, 300));

@@ -346,6 +346,18 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_documented_deployment_parses_with_tls_and_access() {
+        let c = Config::parse(include_str!("../../infra/eds-cloud.example.toml")).unwrap();
+        let tls = c.tls.expect("[tls]");
+        assert!(tls.client_ca.is_some() && tls.validate().is_ok());
+        assert!(c.access.is_some());
+        assert!(!c.allow_plain_http);
+        assert_eq!(c.devices[0].client_cert_sha256.len(), 1);
+        let mqtt = c.flags.mqtt.expect("[flags.mqtt]");
+        assert!(mqtt.tls_ca.is_some() && mqtt.password_file.is_some());
+    }
+
+    #[test]
     fn minimal_config_uses_local_store_and_unknown_keys_are_refused() {
         let c = Config::parse("[[devices]]\nid = \"d\"\nkeys = []\n").unwrap();
         assert!(matches!(c.store, StoreConfig::Local { .. }));

@@ -112,6 +112,25 @@ impl Buckets {
 
     /// Takes a token for `key`, or says how long until one is there.
     pub fn take(&self, key: &str, now: Instant) -> Result<(), Duration> {
+        self.refill(key, now, true)
+    }
+
+    /// Whether `key` has a token, without taking it (see [`Buckets::charge`]).
+    pub fn check(&self, key: &str, now: Instant) -> Result<(), Duration> {
+        self.refill(key, now, false)
+    }
+
+    /// Takes a token for `key` after the fact: a request that [`Buckets::check`] let through
+    /// and that turned out to be the key's own (accepted). Requests in flight together may
+    /// leave the bucket in debt, at most one burst deep.
+    pub fn charge(&self, key: &str) {
+        let mut m = self.map.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((tokens, _)) = m.get_mut(key) {
+            *tokens = (*tokens - 1.0).max(-self.burst);
+        }
+    }
+
+    fn refill(&self, key: &str, now: Instant, take: bool) -> Result<(), Duration> {
         let mut m = self.map.lock().unwrap_or_else(|e| e.into_inner());
         if m.len() >= MAX_BUCKETS && !m.contains_key(key) {
             let (rate, burst) = (self.rate, self.burst);
@@ -124,7 +143,9 @@ impl Buckets {
             .min(self.burst);
         *at = now;
         if *tokens >= 1.0 {
-            *tokens -= 1.0;
+            if take {
+                *tokens -= 1.0;
+            }
             Ok(())
         } else {
             Err(Duration::from_secs_f64((1.0 - *tokens) / self.rate))
@@ -170,6 +191,13 @@ mod tests {
         assert!(b.take("b", t0).is_ok(), "buckets are per key");
         assert!(b.take("a", t0 + Duration::from_millis(110)).is_ok());
         assert!(Buckets::new(0.0, 5.0).is_none());
+        // check() takes nothing; charge() takes after the fact.
+        let c = Buckets::new(1.0, 1.0).unwrap();
+        for _ in 0..5 {
+            assert!(c.check("d", t0).is_ok());
+        }
+        c.charge("d");
+        assert!(c.check("d", t0).is_err());
         let bad = RateConfig {
             per_device_per_s: f64::NAN,
             ..RateConfig::default()

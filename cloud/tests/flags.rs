@@ -293,13 +293,16 @@ fn mosquitto_bin() -> &'static str {
 
 impl PrivateBroker {
     fn new(dir: &Path) -> PrivateBroker {
+        Self::with_listener(dir, "allow_anonymous true\n")
+    }
+
+    /// A broker whose listener has these settings (TLS files, authentication).
+    fn with_listener(dir: &Path, settings: &str) -> PrivateBroker {
         let port = free_port();
         let conf = dir.join("mosquitto.conf");
         std::fs::write(
             &conf,
-            format!(
-                "listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nlog_dest stdout\n"
-            ),
+            format!("listener {port} 127.0.0.1\n{settings}persistence false\nlog_dest stdout\n"),
         )
         .unwrap();
         PrivateBroker {
@@ -956,4 +959,83 @@ fn sink_errors_say_whether_to_retry() {
     assert!(SinkError::Transport("x".into()).is_retriable());
     assert!(!SinkError::Rejected("x".into()).is_retriable());
     assert_eq!(SinkError::Timeout(Duration::from_secs(1)).code(), "timeout");
+}
+
+/// The MQTT sink over TLS with a user name and password file (issue #15): it verifies the
+/// broker against `tls_ca` and authenticates; a wrong password never connects; an unusable TLS
+/// file is named when the sink is made.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn mqtt_sink_over_tls_with_credentials() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ca_key = rcgen::KeyPair::generate().unwrap();
+    let mut p = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    p.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    let ca = p.self_signed(&ca_key).unwrap();
+    let key = rcgen::KeyPair::generate().unwrap();
+    let mut p = rcgen::CertificateParams::new(vec!["localhost".to_owned()]).unwrap();
+    p.subject_alt_names
+        .push(rcgen::SanType::IpAddress("127.0.0.1".parse().unwrap()));
+    let cert = p.signed_by(&key, &ca, &ca_key).unwrap();
+    for (name, pem) in [
+        ("ca.pem", ca.pem()),
+        ("server.pem", cert.pem()),
+        ("server.key", key.serialize_pem()),
+    ] {
+        std::fs::write(d.join(name), pem).unwrap();
+    }
+    let passwd = d.join("passwd");
+    let out = Command::new("mosquitto_passwd")
+        .args(["-b", "-c"])
+        .arg(&passwd)
+        .args(["ingest", "s3cret-flag-pass"])
+        .output()
+        .expect("mosquitto_passwd (apt mosquitto)");
+    assert!(out.status.success(), "{out:?}");
+    let mut broker = PrivateBroker::with_listener(
+        d,
+        &format!(
+            "certfile {}\nkeyfile {}\nallow_anonymous false\npassword_file {}\n",
+            d.join("server.pem").display(),
+            d.join("server.key").display(),
+            passwd.display()
+        ),
+    );
+    broker.start();
+    let good = d.join("good.pass");
+    std::fs::write(&good, "s3cret-flag-pass\n").unwrap();
+    let bad = d.join("bad.pass");
+    std::fs::write(&bad, "guess\n").unwrap();
+    let config = |pass: &Path| MqttConfig {
+        tls_ca: Some(d.join("ca.pem")),
+        username: Some("ingest".into()),
+        password_file: Some(pass.to_owned()),
+        ..mqtt_config("127.0.0.1", broker.port)
+    };
+    let mqtt = MqttSink::new(&config(&good)).unwrap();
+    assert!(
+        mqtt.wait_connected(Duration::from_secs(15)).await,
+        "{mqtt:?}: {}",
+        std::fs::read_to_string(&broker.log).unwrap_or_default()
+    );
+    mqtt.publish(&flag_event(&unique("dev-tls"), 0))
+        .await
+        .expect("acknowledged over TLS");
+    let wrong = MqttSink::new(&config(&bad)).unwrap();
+    assert!(!wrong.wait_connected(Duration::from_secs(3)).await);
+    // Plain MQTT to the TLS listener does not connect either.
+    let plain = MqttSink::new(&mqtt_config("127.0.0.1", broker.port)).unwrap();
+    assert!(!plain.wait_connected(Duration::from_secs(2)).await);
+    let e = MqttSink::new(&MqttConfig {
+        tls_ca: Some(d.join("missing-ca.pem")),
+        ..mqtt_config("127.0.0.1", broker.port)
+    })
+    .unwrap_err();
+    assert!(e.contains("missing-ca.pem"), "{e}");
+    let e = MqttSink::new(&MqttConfig {
+        password_file: Some(good.clone()),
+        ..mqtt_config("127.0.0.1", broker.port)
+    })
+    .unwrap_err();
+    assert!(e.contains("needs username"), "{e}");
 }

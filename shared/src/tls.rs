@@ -98,7 +98,8 @@ pub fn client_config(
             .with_client_auth_cert(load_certs(cert)?, load_key(key)?)
             .map_err(|e| {
                 format!(
-                    "{} and {}: the key does not fit the certificate: {e}",
+                    "{} and {}: not usable as a client certificate and its key (a key of \
+                     another certificate, or not an X.509 v3 certificate): {e}",
                     cert.display(),
                     key.display()
                 )

@@ -243,17 +243,39 @@ fn floods_are_answered_429_and_slow_requests_408() {
         &dir.join("cloud.key"),
         &local_store(&dir.join("store")),
         &[("robot-a", &pubkey_hex(&key))],
-        "[rate]\nper_device_per_s = 0.5\nper_device_burst = 2\nper_source_per_s = 1\nper_source_burst = 6\nrequest_timeout_secs = 1\n",
+        "[rate]\nper_device_per_s = 0.5\nper_device_burst = 3\nper_source_per_s = 1\nper_source_burst = 10\nrequest_timeout_secs = 1\n",
     );
     let cloud = Cloud::start(&config, &dir.join("cloud.log"));
     let url = &cloud.url;
     let head = |d: &str| get(&format!("{url}/v1/devices/{d}/head"), None);
-    assert_ne!(head("robot-a").0, 429);
-    assert_ne!(head("robot-a").0, 429);
+    // A stranger's refused requests naming the device do not drain the device's bucket
+    // (404 no_records: nothing stored yet).
+    for _ in 0..3 {
+        assert_eq!(head("robot-a").0, 404);
+    }
+    // The device's accepted requests do: its first record (1 token), two heads (2 more).
+    let db = dir.join("ledger-a");
+    build_ledger(&db, &key, "robot-a", 1, "a", |_| None);
+    let body = {
+        let ledger = eds_edge::ledger::Ledger::open_existing(&db).unwrap();
+        let mut s = Vec::new();
+        eds_proto::stream::write_header(&mut s);
+        eds_proto::stream::write_frame(&mut s, &ledger.get(0).unwrap().unwrap());
+        s
+    };
+    let (st, v) = http_send(
+        "POST",
+        &format!("{url}/v1/devices/robot-a/records"),
+        "application/vnd.edgesentry.records",
+        &body,
+    );
+    assert_eq!(st, 200, "{v}");
+    assert_eq!(head("robot-a").0, 200);
+    assert_eq!(head("robot-a").0, 200);
     let (s, v, _) = head("robot-a");
     assert_eq!((s, code(&v)), (429, "rate_limited"), "{v}");
     assert!(v["error"]["message"].as_str().unwrap().contains("device"));
-    // Another device has its own bucket; the source's bucket (6) is nearly spent now.
+    // Another device has its own bucket; the source's bucket (10) is nearly spent now.
     assert_ne!(head("robot-b").0, 429);
     for _ in 0..5 {
         assert_eq!(
@@ -320,4 +342,76 @@ fn floods_are_answered_429_and_slow_requests_408() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("[rate] per_source_per_s"));
+}
+
+/// Pending chunk uploads (unauthenticated writes) are capped per replica: a chunk of one blob
+/// more than `limits.max_pending_uploads` is answered `429 over_quota` with `Retry-After` and
+/// not stored; once the pending blob completes, the other's chunks are taken.
+#[test]
+fn pending_chunk_uploads_are_capped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let key = eds_shared::keys::generate();
+    let config = write_config(
+        &dir.join("cloud.toml"),
+        &dir.join("cloud.key"),
+        &local_store(&dir.join("store")),
+        &[("robot-a", &pubkey_hex(&key))],
+        "[limits]\nmax_pending_uploads = 1\n",
+    );
+    let cloud = Cloud::start(&config, &dir.join("cloud.log"));
+    let url = &cloud.url;
+    let blob = |s: u64| vec![s as u8 + 1; 5000];
+    let db = dir.join("ledger-a");
+    build_ledger(&db, &key, "robot-a", 2, "a", |s| Some(blob(s)));
+    let body = {
+        let ledger = eds_edge::ledger::Ledger::open_existing(&db).unwrap();
+        let mut s = Vec::new();
+        eds_proto::stream::write_header(&mut s);
+        for r in ledger.range(0..2) {
+            eds_proto::stream::write_frame(&mut s, &r.unwrap().1);
+        }
+        s
+    };
+    let (st, v) = http_send(
+        "POST",
+        &format!("{url}/v1/devices/robot-a/records"),
+        "application/vnd.edgesentry.records",
+        &body,
+    );
+    assert_eq!(st, 200, "{v}");
+    let hash = |s: u64| hex::encode(blake3::hash(&blob(s)).as_bytes());
+    let chunk = |s: u64, from: usize, to: usize| {
+        let r = ureq::put(&format!("{url}/v1/blobs/{}/chunks/{from}", hash(s)))
+            .set("Content-Type", "application/octet-stream")
+            .send_bytes(&blob(s)[from..to]);
+        match r {
+            Ok(r) => (r.status(), None, r.into_string().unwrap()),
+            Err(ureq::Error::Status(st, r)) => (
+                st,
+                r.header("Retry-After").map(str::to_owned),
+                r.into_string().unwrap(),
+            ),
+            Err(e) => panic!("{e}"),
+        }
+    };
+    assert_eq!(chunk(0, 0, 1000).0, 200);
+    let (st, after, text) = chunk(1, 0, 1000);
+    let v: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!((st, code(&v)), (429, "over_quota"), "{v}");
+    assert_eq!(after.as_deref(), Some("60"));
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("max_pending_uploads"),
+        "{v}"
+    );
+    let (_, status, _) = get(&format!("{url}/v1/blobs/{}", hash(1)), None);
+    assert_eq!(status["missing_bytes"], 5000, "nothing stored: {status}");
+    // The pending blob completes: it stops counting.
+    let (st, _, text) = chunk(0, 1000, 5000);
+    assert_eq!(st, 200, "{text}");
+    assert!(text.contains("\"complete\":true"), "{text}");
+    assert_eq!(chunk(1, 0, 1000).0, 200);
 }

@@ -418,7 +418,7 @@ fn plain_http_off_loopback_is_refused_at_start() {
         "{err}"
     );
     // A TLS file that is not one is named at start.
-    std::fs::write(&dir.join("bad.pem"), "junk").unwrap();
+    std::fs::write(dir.join("bad.pem"), "junk").unwrap();
     std::fs::write(
         &config,
         format!(

@@ -9,7 +9,7 @@
 //!   of a record is the commit point of its append, and the ledger's head *is* the last key of
 //!   this tree: there is no separate head entry to keep in step.
 //! - `meta`: the keys below.
-//! - `receipts`: the cloud's receipts (reserved; empty for now).
+//! - `receipts`: the cloud's countersigned receipts, stored by `eds push` and `eds sync`.
 //!
 //! Meta keys. No append uses a transaction; each is ordinary writes, in this order, then one
 //! flush: (`keys`,) records, `tip`. sled recovers a prefix of its log, so after a crash these
