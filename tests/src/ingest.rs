@@ -570,6 +570,17 @@ pub fn build_ledger(
     ledger_hashes(&ledger)
 }
 
+/// Records `range` of a (closed) ledger as the body of a record batch (formats §3).
+pub fn records_body(db: &Path, range: std::ops::Range<u64>) -> Vec<u8> {
+    let ledger = Ledger::open_existing(db).expect("open the ledger");
+    let mut s = Vec::new();
+    eds_proto::stream::write_header(&mut s);
+    for r in ledger.range(range) {
+        eds_proto::stream::write_frame(&mut s, &r.expect("read a record").1);
+    }
+    s
+}
+
 /// The record hashes of an open ledger, in order.
 pub fn ledger_hashes(ledger: &Ledger) -> Vec<[u8; 32]> {
     let len = ledger.len().unwrap();

@@ -256,13 +256,7 @@ fn floods_are_answered_429_and_slow_requests_408() {
     // The device's accepted requests do: its first record (1 token), two heads (2 more).
     let db = dir.join("ledger-a");
     build_ledger(&db, &key, "robot-a", 1, "a", |_| None);
-    let body = {
-        let ledger = eds_edge::ledger::Ledger::open_existing(&db).unwrap();
-        let mut s = Vec::new();
-        eds_proto::stream::write_header(&mut s);
-        eds_proto::stream::write_frame(&mut s, &ledger.get(0).unwrap().unwrap());
-        s
-    };
+    let body = records_body(&db, 0..1);
     let (st, v) = http_send(
         "POST",
         &format!("{url}/v1/devices/robot-a/records"),
@@ -364,15 +358,7 @@ fn pending_chunk_uploads_are_capped() {
     let blob = |s: u64| vec![s as u8 + 1; 5000];
     let db = dir.join("ledger-a");
     build_ledger(&db, &key, "robot-a", 2, "a", |s| Some(blob(s)));
-    let body = {
-        let ledger = eds_edge::ledger::Ledger::open_existing(&db).unwrap();
-        let mut s = Vec::new();
-        eds_proto::stream::write_header(&mut s);
-        for r in ledger.range(0..2) {
-            eds_proto::stream::write_frame(&mut s, &r.unwrap().1);
-        }
-        s
-    };
+    let body = records_body(&db, 0..2);
     let (st, v) = http_send(
         "POST",
         &format!("{url}/v1/devices/robot-a/records"),

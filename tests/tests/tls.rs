@@ -111,15 +111,6 @@ fn code(v: &Value) -> &str {
     v["error"]["code"].as_str().unwrap_or("")
 }
 
-/// The first record of a ledger, as the body of a record batch.
-fn first_record_batch(db: &Path) -> Vec<u8> {
-    let ledger = eds_edge::ledger::Ledger::open_existing(db).unwrap();
-    let mut s = Vec::new();
-    eds_proto::stream::write_header(&mut s);
-    eds_proto::stream::write_frame(&mut s, &ledger.get(0).unwrap().unwrap());
-    s
-}
-
 fn s(p: &Path) -> String {
     p.display().to_string()
 }
@@ -183,13 +174,36 @@ fn device_certificates_bind_writes_and_refusals_name_the_reason() {
     build_ledger(&db, &key_a, "robot-a", 4, "a", |s| {
         (s == 1).then(|| vec![9u8; 5000])
     });
-    let batch = first_record_batch(&db);
+    let batch = records_body(&db, 0..1);
     let records = format!("{url}/v1/devices/robot-a/records");
     let ca_file = ca.ca_file.as_path();
 
     // The public web roots do not know this CA: eds push without --ca-file cannot connect.
     let untrusting = push(&db, &url, &[]);
-    assert_ne!(untrusting.code, 0, "{:?}", untrusting.json);
+    assert_eq!(untrusting.code, 2, "{:?}", untrusting.json);
+    assert_eq!(
+        untrusting.json["error"]["code"], "tls",
+        "{}",
+        untrusting.json
+    );
+    assert!(
+        untrusting.stderr.contains("--ca-file"),
+        "{}",
+        untrusting.stderr
+    );
+    // eds sync stops at once on it too, naming the fix, instead of retrying until it gives up.
+    let t = Instant::now();
+    let out = Command::new(bin("eds"))
+        .args(["sync", "--db", &s(&db), "--url", &url, "--once", "--json"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(
+        text.contains("\"tls\"") || text.contains("TLS failed"),
+        "{text}"
+    );
+    assert!(t.elapsed() < Duration::from_secs(60), "{:?}", t.elapsed());
     // No client certificate: robot-a's pinned entry refuses its writes.
     let (st, v) = call(agent(ca_file, None).post(&records), Some(&batch));
     assert_eq!((st, code(&v)), (403, "device_cert_required"), "{v}");
@@ -398,44 +412,36 @@ fn plain_http_off_loopback_is_refused_at_start() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let config = dir.join("cloud.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "listen = \"0.0.0.0:0\"\ncloud_key = {:?}\n{}\n",
-            s(&dir.join("cloud.key")),
-            local_store(&dir.join("store"))
-        ),
-    )
-    .unwrap();
-    let out = Command::new(bin("eds-cloud"))
-        .args(["serve", "--config", &s(&config)])
-        .output()
+    // Serves with `listen` and more TOML: it must fail; its stderr.
+    let refused = |listen: &str, more: &str| {
+        std::fs::write(
+            &config,
+            format!(
+                "listen = {listen:?}\ncloud_key = {:?}\n{}\n{more}",
+                s(&dir.join("cloud.key")),
+                local_store(&dir.join("store"))
+            ),
+        )
         .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+        let out = Command::new(bin("eds-cloud"))
+            .args(["serve", "--config", &s(&config)])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = refused("0.0.0.0:0", "");
     assert!(
         err.contains("plain HTTP") && err.contains("[tls]") && err.contains("allow_plain_http"),
         "{err}"
     );
     // A TLS file that is not one is named at start.
     std::fs::write(dir.join("bad.pem"), "junk").unwrap();
-    std::fs::write(
-        &config,
-        format!(
-            "listen = \"127.0.0.1:0\"\ncloud_key = {:?}\n{}\n[tls]\ncert = {:?}\nkey = {:?}\n",
-            s(&dir.join("cloud.key")),
-            local_store(&dir.join("store")),
-            s(&dir.join("bad.pem")),
-            s(&dir.join("bad.pem"))
-        ),
-    )
-    .unwrap();
-    let out = Command::new(bin("eds-cloud"))
-        .args(["serve", "--config", &s(&config)])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let bad = s(&dir.join("bad.pem"));
+    let err = refused(
+        "127.0.0.1:0",
+        &format!("[tls]\ncert = {bad:?}\nkey = {bad:?}\n"),
+    );
     assert!(
         err.contains("[tls] cert") && err.contains("bad.pem"),
         "{err}"

@@ -184,6 +184,20 @@ pub enum ClientError {
         /// request left.
         before_connect: bool,
     },
+    /// The TLS handshake failed on a certificate (the server's is not vouched for by the CA
+    /// trusted, or ours was refused): retrying cannot help; the configuration must change.
+    #[error(
+        "{method} {url}: TLS failed: {message} (the server's certificate must be issued by the \
+         CA of --ca-file / ca_file; a client certificate by the ingest's client CA)"
+    )]
+    Tls {
+        /// Request method.
+        method: &'static str,
+        /// Request URL.
+        url: String,
+        /// The TLS error.
+        message: String,
+    },
     /// A 2xx answer that is not what the API documents.
     #[error("{method} {url}: unexpected answer: {message}")]
     Protocol {
@@ -569,6 +583,16 @@ pub struct FrameAck {
     pub status: String,
 }
 
+/// Whether a transport error is a certificate problem (rustls's `invalid peer certificate`,
+/// or an alert the server sent about ours), not a network one.
+fn is_certificate_error(t: &ureq::Transport) -> bool {
+    let m = t.to_string();
+    m.contains("invalid peer certificate")
+        || m.contains("received fatal alert: Bad")
+        || m.contains("CertificateRequired")
+        || m.contains("UnknownCA")
+}
+
 /// A blocking client of one ingest server.
 #[derive(Debug, Clone)]
 pub struct Client {
@@ -704,6 +728,13 @@ impl Client {
                 } else {
                     Attempt::Final(ClientError::Refused(refusal))
                 }
+            }
+            Err(ureq::Error::Transport(t)) if is_certificate_error(&t) => {
+                Attempt::Final(ClientError::Tls {
+                    method,
+                    url: url.to_owned(),
+                    message: t.to_string(),
+                })
             }
             Err(ureq::Error::Transport(t)) => {
                 let e = ClientError::Unreachable {

@@ -193,7 +193,7 @@ impl PushError {
     }
 
     /// A stable code: the server's error code when it sent one, else one of
-    /// `unreachable`, `server_error`, `protocol`, `invalid_url`, `ledger`, `local`, `cloud`.
+    /// `unreachable`, `server_error`, `protocol`, `invalid_url`, `tls`, `ledger`, `local`, `cloud`.
     pub fn code(&self) -> String {
         match self {
             PushError::Client { source, .. } => match (source.code(), source) {
@@ -202,6 +202,7 @@ impl PushError {
                 (None, ClientError::Server { .. }) => "server_error".into(),
                 (None, ClientError::Unreachable { .. }) => "unreachable".into(),
                 (None, ClientError::InvalidUrl { .. }) => "invalid_url".into(),
+                (None, ClientError::Tls { .. }) => "tls".into(),
                 (None, _) => "protocol".into(),
             },
             PushError::Ledger(e) => e.code().to_owned(),

@@ -216,6 +216,10 @@ impl SyncError {
     pub fn code(&self) -> String {
         match self {
             SyncError::Ledger(e) => e.code().to_owned(),
+            SyncError::Refused {
+                source: ClientError::Tls { .. },
+                ..
+            } => "tls".into(),
             SyncError::Refused { source, .. } => source.code().unwrap_or("refused").to_owned(),
             SyncError::Push(e) => e.code(),
             SyncError::GaveUp(_) => "gave_up".into(),
@@ -225,7 +229,14 @@ impl SyncError {
 
     /// Whether the cloud refused (exit 1) rather than the sync could not run (exit 2).
     pub fn is_refusal(&self) -> bool {
-        matches!(self, SyncError::Refused { .. })
+        let tls = matches!(
+            self,
+            SyncError::Refused {
+                source: ClientError::Tls { .. },
+                ..
+            }
+        );
+        (matches!(self, SyncError::Refused { .. }) && !tls)
             || matches!(self, SyncError::Push(e) if e.refusal().is_some())
     }
 }
