@@ -219,6 +219,11 @@ impl Ledger {
         if entries.is_empty() {
             return Ok((Vec::new(), self.lock_state()?.len()));
         }
+        if self.reserve_released {
+            return Err(LedgerError::DiskFull {
+                path: self.path.clone(),
+            });
+        }
         let vk = key.verifying_key();
         let kid = key_id(&vk);
         let (prepared, contents) = prepare(entries, kid, rotation.is_some())?;

@@ -41,6 +41,18 @@ pub enum LedgerError {
         /// The process that holds it, when known (from the pid file the holder wrote).
         holder: Option<u32>,
     },
+    /// The disk is full: this ledger was opened by releasing its reserve
+    /// ([`RESERVE_FILE`](super::RESERVE_FILE)), and appends are refused so that the freed
+    /// space stays for reading, verifying and shipping the records already there.
+    #[error(
+        "the disk of ledger {} is full (no space left on device): appends are refused until \
+         space is freed (the ledger can still be read, verified, exported and synced)",
+        path.display()
+    )]
+    DiskFull {
+        /// Ledger directory.
+        path: PathBuf,
+    },
     /// There is no ledger at the path (only for [`Ledger::open_existing`](super::Ledger::open_existing)).
     #[error("no ledger at {}", path.display())]
     NotFound {
@@ -179,6 +191,7 @@ impl LedgerError {
             Self::Io { .. } => "io",
             Self::Storage { .. } => "storage",
             Self::InUse { .. } => "ledger_in_use",
+            Self::DiskFull { .. } => "disk_full",
             Self::NotFound { .. } => "not_found",
             Self::Corrupt { .. } => "corrupt_store",
             Self::BadMeta { .. } => "bad_meta",

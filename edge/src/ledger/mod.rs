@@ -144,6 +144,8 @@ pub struct Ledger {
     flushes: AtomicU64,
     /// Set when a write failed part-way: the in-memory state may no longer match the store.
     failed: AtomicBool,
+    /// The disk is full and the reserve is gone ([`RESERVE_FILE`]): appends are refused.
+    reserve_released: bool,
 }
 
 /// How long [`Ledger::open`] waits for sled's file lock (a handle dropped just before may still
@@ -153,6 +155,41 @@ const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
 /// File beside sled's files holding the pid of the process that has the ledger open, so that
 /// a second process can say who holds the lock. Informational only: the lock is sled's.
 pub const PID_FILE: &str = "eds.pid";
+
+/// A file of [`RESERVE_BYTES`] zeros kept in the ledger directory: disk space set aside so the
+/// ledger still opens on a full disk. sled zero-fills the rest of its current segment at every
+/// open (about half a MB); on a full disk that fails, and the backlog could not be shipped or
+/// exported until someone freed space. An open that fails for want of space deletes the
+/// reserve and tries again (and says so on stderr); a later open re-creates it when the space
+/// is there.
+pub const RESERVE_FILE: &str = "reserve";
+
+/// Size of [`RESERVE_FILE`].
+pub const RESERVE_BYTES: usize = 2 << 20;
+
+/// Whether a sled error is the disk being full.
+fn is_disk_full(e: &sled::Error) -> bool {
+    matches!(e, sled::Error::Io(io) if io.kind() == std::io::ErrorKind::StorageFull)
+}
+
+/// Writes the reserve when it is missing (best effort: on a full disk it stays missing);
+/// whether it is there now.
+fn ensure_reserve(dir: &Path) -> bool {
+    let path = dir.join(RESERVE_FILE);
+    if std::fs::metadata(&path).is_ok_and(|m| m.len() == RESERVE_BYTES as u64) {
+        return true;
+    }
+    // Real bytes, synced: a sparse file would reserve nothing.
+    let written = std::fs::File::create(&path).and_then(|mut f| {
+        use std::io::Write as _;
+        f.write_all(&vec![0u8; RESERVE_BYTES])?;
+        f.sync_all()
+    });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&path);
+    }
+    written.is_ok()
+}
 
 /// Whether a sled open failed on the file lock another process holds.
 fn is_lock_error(e: &sled::Error) -> bool {
@@ -205,7 +242,27 @@ impl Ledger {
             path: path.clone(),
             source,
         };
-        let db = open_db(&path).map_err(|e| {
+        let existed = path.join("db").is_file();
+        let mut reserve_released;
+        let db = match open_db(&path) {
+            Err(e) if is_disk_full(&e) && path.join(RESERVE_FILE).is_file() => {
+                let _ = std::fs::remove_file(path.join(RESERVE_FILE));
+                reserve_released = true;
+                eprintln!(
+                    "eds: warning: the disk of {} is full: released the ledger's {} MiB \
+                     reserve to open it; appends are refused until space is freed",
+                    path.display(),
+                    RESERVE_BYTES >> 20
+                );
+                open_db(&path)
+            }
+            // Opened after an earlier release, still without the space for a reserve.
+            other => {
+                reserve_released = existed && !path.join(RESERVE_FILE).is_file();
+                other
+            }
+        };
+        let db = db.map_err(|e| {
             if is_lock_error(&e) {
                 LedgerError::InUse {
                     holder: lock_holder(&path),
@@ -227,6 +284,9 @@ impl Ledger {
         let files = SledFiles::open(&path, &[blobs.root()])?;
         let state = store::load_state(&path, &records, &meta, &blobs)?;
         let len = state.len();
+        if ensure_reserve(&path) {
+            reserve_released = false;
+        }
         Ok(Ledger {
             path,
             db,
@@ -241,6 +301,7 @@ impl Ledger {
             durable_len: AtomicU64::new(len),
             flushes: AtomicU64::new(0),
             failed: AtomicBool::new(false),
+            reserve_released,
         })
     }
 
