@@ -117,6 +117,15 @@ install_mosquitto() {
   apt_install mosquitto mosquitto-clients
 }
 
+install_faketime() {
+  # libfaketime: tools/faults/edge.py steps the clock of `eds` with it.
+  if [ -e /usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1 ] || command -v faketime >/dev/null 2>&1; then
+    return 0
+  fi
+  log "installing faketime (apt; the clock campaign of tools/faults/edge.py)"
+  apt_install faketime
+}
+
 mosquitto_bin() {
   command -v mosquitto 2>/dev/null || echo /usr/sbin/mosquitto
 }
@@ -258,6 +267,7 @@ with_lock() {
 cmd_start() {
   start_moto
   start_mosquitto
+  install_faketime
 }
 
 cmd_stop() {

@@ -2,7 +2,8 @@
 # The whole test suite, exactly as CI runs it (.ci/run calls this script).
 #
 # Installs what the tests need when it is missing, then runs the gates: format, lints, the
-# architecture invariants, every test, the fuzz targets' build and a benchmark smoke run.
+# architecture invariants, every test, the fault-injection harnesses at CI size, the fuzz
+# targets' build and a benchmark smoke run.
 # Safe to run again and again: each install step is skipped when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -40,6 +41,11 @@ EDS_BIN_DIR="$bin_dir" cargo test --workspace --locked
 step "second, independent verifier (Python, written from docs/formats.md) on the golden vectors"
 python3 -c 'import blake3' 2>/dev/null || python3 -m pip install --quiet blake3
 python3 tools/pyverify/run_vectors.py
+
+step "fault injection at CI size (tools/faults; the full runs and their figures: docs/reliability.md)"
+python3 tools/faults/edge.py all --quick --bin-dir "$bin_dir"
+python3 tools/faults/cloud.py all --quick --bin-dir "$bin_dir"
+python3 tools/faults/load.py --quick --bin-dir "$bin_dir"
 
 step "fuzz targets build"
 cargo build --manifest-path fuzz/Cargo.toml --locked --bins
