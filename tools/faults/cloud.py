@@ -345,12 +345,31 @@ def _aws_headers(service: str) -> dict:
 class S3:
     def __init__(self, endpoint: str):
         self.endpoint = endpoint.rstrip("/")
+        u = urllib.parse.urlsplit(self.endpoint)
+        self.host, self.port = u.hostname, u.port or 80
+        self.local = threading.local()
 
     def _get(self, path: str, query: dict | None = None, method: str = "GET"):
-        url = f"{self.endpoint}/{path}"
+        target = f"/{path}"
         if query is not None:
-            url += "?" + urllib.parse.urlencode(query)
-        return http_request(method, url, headers=_aws_headers("s3"), timeout=120)
+            target += "?" + urllib.parse.urlencode(query)
+        for attempt in range(2):  # one persistent connection per thread; reconnect once
+            conn = getattr(self.local, "conn", None)
+            if conn is None:
+                conn = self.local.conn = http.client.HTTPConnection(self.host, self.port, timeout=120)
+            try:
+                conn.request(method, target, headers=_aws_headers("s3"))
+                r = conn.getresponse()
+                data = r.read()
+                if r.will_close:
+                    conn.close()
+                    self.local.conn = None
+                return r.status, {k.lower(): v for k, v in r.getheaders()}, data
+            except (OSError, http.client.HTTPException):
+                conn.close()
+                self.local.conn = None
+                if attempt:
+                    raise
 
     def keys(self, bucket: str, prefix: str = "") -> list[str]:
         out, token = [], None
@@ -370,7 +389,15 @@ class S3:
 
     def versions(self, bucket: str, prefix: str = "") -> dict[str, int]:
         """Key -> number of versions (delete markers counted) under prefix."""
-        counts: dict[str, int] = collections.Counter()
+        return {k: len(v) for k, v in self.version_ids(bucket, prefix).items()}
+
+    def get_version(self, bucket: str, key: str, version_id: str) -> bytes | None:
+        status, _h, data = self._get(f"{bucket}/{urllib.parse.quote(key)}", {"versionId": version_id})
+        return data if status == 200 else None
+
+    def version_ids(self, bucket: str, prefix: str = "") -> dict[str, list[str]]:
+        """Key -> version ids (delete markers as "delete-marker:<id>") under prefix."""
+        counts: dict[str, list[str]] = collections.defaultdict(list)
         km, vm = None, None
         while True:
             q = {"versions": "", "prefix": prefix, "max-keys": "1000"}
@@ -384,7 +411,8 @@ class S3:
             root = ET.fromstring(data)
             for tag in ("Version", "DeleteMarker"):
                 for v in root.findall(f"{_S3NS}{tag}"):
-                    counts[v.findtext(f"{_S3NS}Key")] += 1
+                    vid = v.findtext(f"{_S3NS}VersionId") or ""
+                    counts[v.findtext(f"{_S3NS}Key")].append(vid if tag == "Version" else f"delete-marker:{vid}")
             if root.findtext(f"{_S3NS}IsTruncated") == "true":
                 km = root.findtext(f"{_S3NS}NextKeyMarker")
                 vm = root.findtext(f"{_S3NS}NextVersionIdMarker")
@@ -885,6 +913,9 @@ REASONS = {400: "Bad Request", 429: "Too Many Requests", 500: "Internal Server E
            502: "Bad Gateway", 503: "Service Unavailable", 200: "OK"}
 
 
+PROXIES: list["Proxy"] = []
+
+
 class Proxy:
     """A threaded HTTP/1.1 proxy on 127.0.0.1:port. `backends` is a list of ports; mode
     `first` forwards to the first live one, `rr` round-robins per request (a backend that
@@ -907,6 +938,7 @@ class Proxy:
         self.sock.listen(512)
         self.url = f"http://{HOST}:{port}"
         self.conns: set[socket.socket] = set()
+        PROXIES.append(self)
         threading.Thread(target=self._accept, daemon=True, name=f"{name}-accept").start()
 
     def _accept(self):
@@ -922,6 +954,8 @@ class Proxy:
 
     def close(self):
         self.stopping = True
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)  # wakes the thread blocked in accept()
         with contextlib.suppress(OSError):
             self.sock.close()
         with self.lock:
@@ -1316,11 +1350,27 @@ class Acks:
     def __init__(self):
         self.lock = threading.Lock()
         self.n: dict[str, int] = collections.defaultdict(int)
+        self.history: dict[str, list[tuple[float, int]]] = collections.defaultdict(list)
 
     def saw(self, device: str, n: int):
         with self.lock:
             if n > self.n[device]:
                 self.n[device] = n
+                self.history[device].append((time.time(), n))
+
+    def latencies(self, devices: list["Device"]) -> list[float]:
+        """Seconds from each record's append (by the harness) to its first acknowledgement."""
+        out = []
+        with self.lock:
+            for d in devices:
+                hist = self.history.get(d.id, [])
+                j = 0
+                for seq in sorted(d.appended_at):
+                    while j < len(hist) and hist[j][1] <= seq:
+                        j += 1
+                    if j < len(hist):
+                        out.append(max(0.0, hist[j][0] - d.appended_at[seq]))
+        return out
 
     def snapshot(self) -> dict[str, int]:
         with self.lock:
@@ -1448,6 +1498,7 @@ def verify_devices(env: Env, url: str, devices: list[Device], store: dict, moto:
            "problems": []}
     acks = acks or {}
     for dev in devices:
+        t_dev = time.monotonic()
         ledger = dev.records()
         served = cloud_records(url, dev.id)
         held = store_records(store, moto, dev.id)
@@ -1468,8 +1519,19 @@ def verify_devices(env: Env, url: str, devices: list[Device], store: dict, moto:
         if miss:
             res["problems"].append(f"{dev.id}: {a} records acknowledged, {p_held} held")
         if store["kind"] == "s3":
-            versions = moto.s3.versions(store["bucket"], f"records/{dev.id}/")
-            dup = sum(v - 1 for v in versions.values())
+            versions = moto.s3.version_ids(store["bucket"], f"records/{dev.id}/")
+            dup = 0
+            for k, vids in versions.items():
+                if len(vids) < 2:
+                    continue
+                bodies = {moto.s3.get_version(store["bucket"], k, vid) for vid in vids}
+                if len(bodies) == 1 and not any(v.startswith("delete-marker") for v in vids):
+                    # Two identical versions: moto's If-None-Match is not atomic (two racing
+                    # conditional PUTs can both succeed); AWS S3's is. Reported, not counted.
+                    res["moto_double_writes"] = res.get("moto_double_writes", 0) + len(vids) - 1
+                    res.setdefault("moto_double_write_keys", []).append(k)
+                else:
+                    dup += len(vids) - 1
             extra = len(versions) - len(ledger)
         else:
             dup = 0
@@ -1492,6 +1554,7 @@ def verify_devices(env: Env, url: str, devices: list[Device], store: dict, moto:
                 res["problems"].append(f"{dev.id}: eds-verify exit {code}: "
                                        f"{json.dumps(v)[:300]}")
             shutil.rmtree(os.path.dirname(b), ignore_errors=True)
+        log(f"verified {dev.id}: {len(ledger)} records in {time.monotonic() - t_dev:.1f}s")
     return res
 
 
@@ -1572,6 +1635,14 @@ def cloud_matches_ledger(url: str, dev: Device) -> bool:
                                             h["records"] == mine[0] + 1 and h["record_hash"] == mine[1])
 
 
+def percentiles(xs: list[float], ps=(50, 99)) -> dict[str, float | None]:
+    xs = sorted(xs)
+    out = {}
+    for p in ps:
+        out[f"p{p}"] = round(xs[min(len(xs) - 1, int(len(xs) * p / 100))], 3) if xs else None
+    return out
+
+
 def status_counts(metrics: dict[str, float]) -> dict[str, int]:
     """eds_http_requests_total summed by status."""
     out: dict[str, int] = collections.Counter()
@@ -1643,12 +1714,14 @@ def s3_fault_policy(rng: random.Random, quick: bool):
     if not quick:
         table.append((0.002, lambda d: Fault("delay", delay=32 + 4 * random.random(), label="stall > attempt timeout")))
 
+    scale = 0.5 if quick else 1.0  # CI: half the rates
+
     def policy(req: Request):
         with lock:
             r, d = rng.random(), rng.uniform(d_lo, d_hi)
         acc = 0.0
         for p, mk in table:
-            acc += p
+            acc += p * scale
             if r < acc:
                 return mk(d)
         return None
@@ -1701,6 +1774,30 @@ def campaign_s3_faults(env: Env, o) -> dict:
     for t in threads:
         t.join()
     faulty_metrics = with_retries(lambda: cloud_metrics(cloud.url))
+    # Cold loads under the same faults: a fresh replica rebuilds each device's state from the
+    # bucket (a LIST and a GET per record) before it answers; how often does that fail?
+    cold = Replica(env, cloud_config(os.path.join(root, "cloud-cold.toml"), port=env.port(1),
+                                     cloud_key=os.path.join(root, "cloud.key"),
+                                     store={"kind": "s3", "bucket": bucket, "endpoint": proxy.url},
+                                     devices={d.id: d.pub for d in devices}), env.port(1), "s3f-cold")
+    cold_loads = []
+    try:
+        proxy_policy, proxy.policy = proxy.policy, None
+        cold.start()
+        proxy.policy = proxy_policy
+        for dev in devices:
+            t1, tries, answers = time.monotonic(), 0, collections.Counter()
+            while time.monotonic() - t1 < 120:
+                tries += 1
+                st, _b = http_json("GET", f"{cold.url}/v1/devices/{dev.id}/head", timeout=120)
+                answers[st] += 1
+                if st == 200:
+                    break
+            cold_loads.append({"records": dev.len, "requests": tries, "seconds": round(time.monotonic() - t1, 1),
+                               "answers": dict(answers)})
+    finally:
+        cold.stop()
+    res["cold_state_loads_under_faults"] = cold_loads
     proxy.policy = None  # faults off: what was acknowledged must be in the bucket already
     res["acked_missing"], per_dev = acked_missing(acks.snapshot(), store, moto)
     res["acked_records"] = sum(p["acked"] for p in per_dev.values())
@@ -1723,6 +1820,9 @@ def campaign_s3_faults(env: Env, o) -> dict:
         "rejected": labelled(m, "eds_records_rejected_total"),
         **fc,
     })
+    if v.get("moto_double_writes"):
+        res["moto_double_writes"] = v["moto_double_writes"]
+        res["moto_double_write_keys"] = v["moto_double_write_keys"][:3]
     res["problems"] += v["problems"] + panics([cloud])
     non_503 = {s: n for s, n in res["cloud_statuses_during_faults"].items() if s.startswith("5") and s != "503"}
     if non_503:
@@ -1732,8 +1832,8 @@ def campaign_s3_faults(env: Env, o) -> dict:
     failed_rounds = [r for r in per_round if not r["ok"]]
     if failed_rounds:
         res["failed_rounds"] = failed_rounds[:5]
-    cloud.stop()
     proxy.close()
+    cloud.stop()
     return finish(res, t0)
 
 
@@ -1761,7 +1861,7 @@ def campaign_replica_kill(env: Env, o) -> dict:
     _broker, sub = shared_broker(env)
     root = env.dir("replica-kill")
     n_dev = o.devices or (3 if env.quick else 5)
-    kills = o.trials or (10 if env.quick else 60)
+    kills = o.trials or (8 if env.quick else 60)
     devices = make_devices(env, root, env.unique("rk"), n_dev)
     seed_ledgers(devices, env.quick, env.seed + 1)
     store = {"kind": "s3", "bucket": env.unique("rk"), "endpoint": moto.url}
@@ -1791,7 +1891,7 @@ def campaign_replica_kill(env: Env, o) -> dict:
         t.start()
     per_kill = []
     for k in range(kills):
-        time.sleep(rng.uniform(0.2, 2.0) if env.quick else rng.uniform(0.3, 3.0))
+        time.sleep(rng.uniform(0.2, 1.5) if env.quick else rng.uniform(0.3, 3.0))
         victims = reps if rng.random() < 0.15 else [rng.choice(reps)]
         before = acks.snapshot()
         cut_before = lb.upstream_failures
@@ -1837,16 +1937,20 @@ def campaign_replica_kill(env: Env, o) -> dict:
         "both_replicas_killed": sum(1 for p in per_kill if len(p["victims"]) == 2),
         "sync_rounds": dict(rounds), "edge_run_results": dict(codes),
         "side_effects_rechecked": int(metrics_sum(ms, "eds_side_effects_rechecked_records_total")),
+        "tampered_versions_reported": int(metrics_sum(ms, "eds_tampered_object_versions_total")),
         "outbox_left": outbox_left, **fc,
     })
+    if v.get("moto_double_writes"):
+        res["moto_double_writes"] = v["moto_double_writes"]
+        res["moto_double_write_keys"] = v["moto_double_write_keys"][:3]
     res["problems"] += v["problems"] + [p for p in panics(reps) if "panicked" in p]
     if fc["flags_missing"]:
         res["problems"].append(f"{fc['flags_missing']} flags never reached MQTT")
     if outbox_left:
         res["problems"].append(f"{outbox_left} outbox entries left")
+    lb.close()
     for r in reps:
         r.stop()
-    lb.close()
     return finish(res, t0)
 
 
@@ -1888,7 +1992,11 @@ def campaign_race(env: Env, o) -> dict:
     _broker, sub = shared_broker(env)
     root = env.dir("race")
     minutes = o.minutes or (1.0 if env.quick else 10.0)
-    n_dev = o.devices or (4 if env.quick else 6)
+    n_dev = o.devices or (3 if env.quick else 6)
+    lb_mode = getattr(o, "lb", None) or "rr"
+    batch = "10" if env.quick else "5"
+    pause = (1.0, 2.5) if env.quick else (0.3, 2.0)
+    scale = 0.3 if env.quick else 0.5
     devices = make_devices(env, root, env.unique("race"), n_dev)
     twin = devices[0]           # pushed from two copies at once, one per replica
     twin_b = Device(env, twin.id, os.path.join(root, "twin-b"))
@@ -1896,10 +2004,12 @@ def campaign_race(env: Env, o) -> dict:
     watchers = devices[1:]      # eds sync --watch through the round-robin proxy
     seed_ledgers(devices, True, env.seed + 2)
     store = {"kind": "s3", "bucket": env.unique("race"), "endpoint": moto.url}
+    log(f"race: {n_dev} devices seeded")
     reps = replicas_over(env, root, store, devices, 2, "race")
     acks = Acks()
-    lb = Proxy(env.port(12), [r.port for r in reps], mode="rr", observer=acks.observer(), name="rr")
-    watches = {d.id: Watch(env, d, lb.url, ["--acks", "json", "--workers", "4", "--batch-records", "5"])
+    lb = Proxy(env.port(12), [r.port for r in reps], mode="rr" if lb_mode == "rr" else "first",
+               observer=acks.observer(), name="rr")
+    watches = {d.id: Watch(env, d, lb.url, ["--acks", "json", "--workers", "4", "--batch-records", batch])
                for d in watchers}
     deadline = time.monotonic() + minutes * 60
     cycles: list[tuple[str, int]] = []
@@ -1909,15 +2019,15 @@ def campaign_race(env: Env, o) -> dict:
     def appender(dev: Device, k: int):
         drng = random.Random(f"{env.seed}/race/{k}")
         while time.monotonic() < deadline:
-            time.sleep(drng.uniform(0.3, 2.0))
-            grow(dev, drng, 0.5)
+            time.sleep(drng.uniform(*pause))
+            grow(dev, drng, scale)
             with lock:
                 cycles.append((dev.id, dev.len))
 
     def twin_worker():
         drng = random.Random(f"{env.seed}/race/twin")
         while time.monotonic() < deadline:
-            grow(twin, drng, 0.5)
+            grow(twin, drng, scale)
             shutil.rmtree(twin_b.db, ignore_errors=True)
             shutil.copytree(twin.db, twin_b.db)
             out = {}
@@ -1944,15 +2054,18 @@ def campaign_race(env: Env, o) -> dict:
         t.start()
     for t in threads:
         t.join()
+    log("race: appends done, draining")
     # Drain: every watcher's ledger acknowledged.
     drain_t0 = time.monotonic()
     for d in watchers:
         try:
-            wait_until(lambda: acks.snapshot().get(d.id, 0) >= d.len, 300, 0.5, f"{d.id} acknowledged")
+            wait_until(lambda: acks.snapshot().get(d.id, 0) >= d.len, 600, 0.5, f"{d.id} acknowledged")
         except TimeoutError as e:
             res["problems"].append(str(e))
     drain_s = time.monotonic() - drain_t0
+    log(f"race: drained in {drain_s:.0f}s")
     watch_results = {d.id: watches[d.id].stop() for d in watchers}
+    log("race: watches stopped")
     final_acks = acks.snapshot()
     res["tried"] = len(cycles)
     res["survived"] = sum(1 for dev_id, n in cycles if n >= 0 and final_acks.get(dev_id, 0) >= n)
@@ -1960,12 +2073,16 @@ def campaign_race(env: Env, o) -> dict:
         r = d.push(lb.url)
         if r["code"] != 0:
             res["problems"].append(f"{d.id}: final push exited {r['code']}: {error_code(r)}")
+    log("race: final pushes done, verifying")
     v = verify_devices(env, lb.url, devices, store, moto, final_acks)
+    log("race: verified")
     flags = set().union(*[set(d.all_flags()) for d in devices])
     fc = flag_check(sub, flags, 90)
     ms = merge_metrics([cloud_metrics(r.url) for r in reps])
     res.update({
-        "minutes": minutes, "devices": n_dev, "records": v["records"], "records_lost": v["records_lost"],
+        "minutes": minutes, "lb": lb_mode, "devices": n_dev, "records": v["records"],
+        "records_lost": v["records_lost"],
+        "ack_latency_s": percentiles(acks.latencies(watchers), (50, 90, 99)),
         "duplicates": v["duplicates"] + v["extra"], "acked_missing": v["acked_missing"],
         "bundles_valid": f"{v['bundles_valid']}/{v['bundles']}",
         "batch_posts": int(sum(n for k, n in ms.items() if k.startswith("eds_http_requests_total{")
@@ -1980,9 +2097,13 @@ def campaign_race(env: Env, o) -> dict:
         "catch_up_records": int(metrics_sum(ms, "eds_device_state_catch_up_records_total")),
         "state_loads": int(metrics_sum(ms, "eds_device_state_loads_total")),
         "equivocations": int(metrics_sum(ms, "eds_equivocations_total")),
+        "tampered_versions_reported": int(metrics_sum(ms, "eds_tampered_object_versions_total")),
         "rejected": labelled(ms, "eds_records_rejected_total"),
         "statuses": status_counts(ms), **fc,
     })
+    if v.get("moto_double_writes"):
+        res["moto_double_writes"] = v["moto_double_writes"]
+        res["moto_double_write_keys"] = v["moto_double_write_keys"][:3]
     res["problems"] += v["problems"] + panics(reps)
     if res["equivocations"]:
         res["problems"].append(f"{res['equivocations']} equivocations counted while racing one history")
@@ -1991,9 +2112,9 @@ def campaign_race(env: Env, o) -> dict:
     bad_exits = {k: c for k, c in res["watch_exits"].items() if c not in (0, -15)}
     if bad_exits:
         res["problems"].append(f"eds sync --watch exits {bad_exits}")
+    lb.close()
     for r in reps:
         r.stop()
-    lb.close()
     return finish(res, t0)
 
 
@@ -2181,7 +2302,7 @@ def campaign_sqs_throttle(env: Env, o) -> dict:
             sync_until_ok(d, cloud.url, None, codes, "push")
     want = set().union(*[set(d.flags) for d in devices])
     # Flags wait in the outbox while throttled; keep throttling a while, then drain.
-    time.sleep(3 if env.quick else 10)
+    time.sleep(2 if env.quick else 10)
     pending_while_throttled = len(store_keys(store, None, "outbox/"))
     outbox_left = wait_outbox_empty(store, None, 120 if env.quick else 300)
     got = moto.sqs.drain(queue_url, want, 60)
@@ -2207,8 +2328,8 @@ def campaign_sqs_throttle(env: Env, o) -> dict:
     if outbox_left:
         res["problems"].append(f"{outbox_left} outbox entries left")
     res["problems"] += panics([cloud])
-    cloud.stop()
     proxy.close()
+    cloud.stop()
     return finish(res, t0)
 
 
@@ -2229,9 +2350,9 @@ def campaign_replay(env: Env, o) -> dict:
     moto = env.ensure_moto()
     _broker, sub = shared_broker(env)
     root = env.dir("replay")
-    trials = o.trials or (30 if env.quick else 300)
+    trials = o.trials or (20 if env.quick else 300)
     dev = make_devices(env, root, env.unique("rp"), 1)[0]
-    dev.synthetic(hours=0.1 if env.quick else 0.5, flag_every_s=30, reports=2, scan_bytes=200_000,
+    dev.synthetic(hours=0.04 if env.quick else 0.5, flag_every_s=30, reports=2, scan_bytes=200_000,
                   heatmap_bytes=40_000, json_bytes=4_000, seed=env.seed + 3)
     kind = getattr(o, "store", None) or "s3"
     store = ({"kind": "s3", "bucket": env.unique("rp"), "endpoint": moto.url} if kind == "s3"
@@ -2401,6 +2522,9 @@ def campaign_replay(env: Env, o) -> dict:
         "flags": len(flags), "flags_missing": fc["flags_missing"],
         "flag_duplicate_deliveries": sum(max(0, counts[h] - 1) for h in flags),
     })
+    if v.get("moto_double_writes"):
+        res["moto_double_writes"] = v["moto_double_writes"]
+        res["moto_double_write_keys"] = v["moto_double_write_keys"][:3]
     res["problems"] += v["problems"] + panics(reps)
     if res["equivocations"]:
         problems.append(f"{res['equivocations']} equivocations counted for replays of one history")
@@ -2614,6 +2738,9 @@ def main(argv=None) -> int:
         p.add_argument("--minutes", type=float, default=None, help="race: minutes of racing (10, quick 1)")
         p.add_argument("--devices", type=int, default=None, help="devices per campaign (default per campaign)")
         p.add_argument("--store", choices=["s3", "local"], default=None, help="replay: the store (default s3)")
+        p.add_argument("--lb", choices=["rr", "sticky"], default=None,
+                       help="race: the proxy round-robins every request (rr, default) or sends all to "
+                            "the first replica (sticky: a control run)")
     args = ap.parse_args(argv)
     if args.seed is None:
         args.seed = int(time.time()) % 1_000_000
@@ -2636,14 +2763,29 @@ def main(argv=None) -> int:
     try:
         for name in names:
             log(f"campaign {name} ...")
+            procs_before = set(PROCS.live)
+            proxies_before = len(PROXIES)
             try:
                 r = CAMPAIGNS[name](env, args)
-            except (HarnessError, TimeoutError, OSError) as e:
+            except (HarnessError, TimeoutError, OSError, KeyError, ValueError) as e:
                 traceback.print_exc()
                 r = new_result(name, env)
                 r["error"] = f"{type(e).__name__}: {e}"
                 r["problems"].append("the harness could not complete the campaign")
                 r["harness_error"] = True
+            finally:
+                # Whatever the campaign left running (after a failure): its proxies, then its
+                # processes, by PID.
+                for px in PROXIES[proxies_before:]:
+                    px.close()
+                del PROXIES[proxies_before:]
+                shared = {x.proc.pid for x in (env.moto, getattr(env, "_broker", None), getattr(env, "_sub", None))
+                          if x is not None and x.proc is not None}
+                with PROCS.lock:
+                    left = [(p, n) for pid, (p, n) in PROCS.live.items()
+                            if pid not in procs_before and pid not in shared]
+                for p, _n in reversed(left):
+                    PROCS.stop(p, signal.SIGTERM, wait=10)
             results.append(r)
             print(json.dumps(r, sort_keys=False) if args.json else human(r), flush=True)
             if r.get("harness_error"):

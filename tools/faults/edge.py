@@ -397,16 +397,19 @@ def ledger_head(env: Env, db: Path) -> tuple[int, str, Proc]:
         return int(m.group(1)), m.group(2), p
     if p.rc == 0 and p.out.strip() == "empty":
         return -1, "", p
+    if p.rc == 2 and "no ledger at" in p.err and not p.crashed:
+        return -1, "", p  # not created yet (a process killed before it opened the ledger)
     return -2, "", p
 
 
 def export_verify(env: Env, db: Path, out: Path, pubkey: str) -> tuple[bool, dict, str]:
-    """`eds ledger export` then `eds-verify --json`: (valid, verdict, text of the failure)."""
+    """`eds ledger export` then `eds-verify --json`: (valid, verdict, text of the failure).
+    When the export itself fails the verdict is `{"export": Proc}`."""
     if out.exists():
-        shutil.rmtree(out)
+        remove_tree(out)
     p = env.run("eds", ["ledger", "export", "--db", db, "--out", out])
     if p.rc != 0:
-        return False, {}, "export failed:\n" + p.text()
+        return False, {"export": p}, "export failed:\n" + p.text()
     v = env.run("eds-verify", [out, "--pubkey", pubkey, "--json"])
     try:
         verdict = json.loads(v.out)
@@ -444,6 +447,19 @@ def check_acked(env: Env, db: Path, acked: dict[int, str], upto: int | None,
         return False, changed, (f"record {upto} has hash {got}, acknowledged {want}"
                                 + ("\n" + p.text() if p else ""))
     return True, 0, ""
+
+
+def copy_tree(src: Path, dst: Path) -> None:
+    """`cp -a` (several times faster than shutil.copytree on a ledger's 256 shard folders)."""
+    r = subprocess.run(["cp", "-a", str(src), str(dst)], capture_output=True, text=True)
+    if r.returncode != 0:
+        shutil.copytree(src, dst, symlinks=True)
+
+
+def remove_tree(path: Path) -> None:
+    subprocess.run(["rm", "-rf", "--one-file-system", str(path)], capture_output=True)
+    if path.exists():
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def tree_files(root: Path) -> dict[str, int]:
@@ -625,17 +641,19 @@ def pl_build(env: Env, rng: random.Random, base: Path, steps: int, device: str
     db = base / "ledger"
     src = base / "src"
     src.mkdir()
+    (base / "snaps").mkdir()
     states: list[PlState] = []
     acked: dict[int, str] = {}
     n = 0
     for k in range(steps):
         op = rng.choices(["append", "stress", "bigpayload"], [4, 5, 1])[0]
         if op == "stress":
-            count = rng.randint(1, 30)
-            batch = 1 if rng.random() < 0.5 else rng.randint(2, 20)
+            # Exactly one acknowledged append per step (one record, or one group commit of a
+            # batch), so that the snapshot after it is that append's durable point.
+            batch = 1 if rng.random() < 0.4 else rng.randint(2, 40)
             blob = rng.choice([0, 0, 100, 4096, 70_000])
             p = env.run("eds", ["ledger", "stress", "--db", db, "--key", key, "--device-id",
-                                device, "--max-records", n + count, "--batch", batch,
+                                device, "--max-records", n + batch, "--batch", batch,
                                 "--blob-bytes", blob])
         else:
             args = ["ledger", "append", "--db", db, "--key", key, "--device-id", device,
@@ -658,14 +676,16 @@ def pl_build(env: Env, rng: random.Random, base: Path, steps: int, device: str
             acked[s] = h
         n = max(acked) + 1
         snap = base / "snaps" / f"{k:03d}"
-        shutil.copytree(db, snap, symlinks=True)
+        copy_tree(db, snap)
         states.append(PlState(snap, acks, tree_files(snap), max(acked)))
         env.say(f"  build step {k}: {op}, {len(acks)} acks, {n} records")
     return states, pub, acked
 
 
 def pl_damage(path: Path, mode: str, off: int) -> None:
-    if mode == "truncate":
+    if mode == "remove":
+        path.unlink()
+    elif mode == "truncate":
         os.truncate(path, off)
     else:
         size = path.stat().st_size
@@ -679,8 +699,8 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
     base = env.work / "powerloss"
     base.mkdir(parents=True)
     device = "powerloss-rig-1"
-    steps = 12 if quick else 40
-    log(f"  building a ledger in {steps} acknowledged steps")
+    steps = 16 if quick else 60
+    log(f"  building a ledger in {steps} acknowledged appends")
     states, pub, acked = pl_build(env, rng, base, steps, device)
     snaps = Snapshots(states)
     st.extra["ledger_records"] = states[-1].maxseq + 1
@@ -690,18 +710,20 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
         files = states[j].files
         region = rng.choices(["torn", "torn-append", "any"], [5, 2, 3])[0]
         damages: list[tuple[str, str, int]] = []  # (rel, mode, offset)
-        legit = False
-        if region in ("torn", "torn-append") and j > 0:
+        prev_files = states[j - 1].files if j > 0 else {}
+        if region in ("torn", "torn-append"):
             r = snaps.torn_region(j, "db")
             if r is not None:
                 mode = rng.choice(["truncate", "zero"])
                 lo, hi = r
+                # A cut during step j, after step j-1 was acknowledged. With the step's blob
+                # files torn as well ("torn-append") it is harsher than a power cut can be:
+                # blobs are fsynced before their record is written.
                 damages.append(("db", mode, rng.randrange(lo, hi)))
-                legit = True
                 if region == "torn-append":
                     new = [f for f in files if f.startswith("objects/")
-                           and f not in states[j - 1].files and files[f] > 0]
-                    for f in new:
+                           and f not in prev_files and files[f] > 0]
+                    for f in rng.sample(new, min(len(new), 3)):
                         mode = rng.choice(["truncate", "zero"])
                         end = data_end(snaps.content(j, f))
                         if end > 0:
@@ -719,12 +741,21 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
             g = rng.choices(names, [{"db": 45, "objects": 30, "spill": 10,
                                      "conf/snap": 15}[x] for x in names])[0]
             rel = rng.choice(groups[g])
-            mode = rng.choice(["truncate", "zero"])
-            content = snaps.content(j, rel)
-            limit = files[rel] if mode == "truncate" else data_end(content)
-            if limit == 0:
-                mode, limit = "truncate", files[rel]
-            damages.append((rel, mode, rng.randrange(limit)))
+            if rel != "db" and rng.random() < 0.15:
+                # The whole file gone (its directory entry lost).
+                damages.append((rel, "remove", 0))
+            else:
+                mode = rng.choice(["truncate", "zero"])
+                content = snaps.content(j, rel)
+                limit = files[rel] if mode == "truncate" else data_end(content)
+                if limit == 0:
+                    mode, limit = "truncate", files[rel]
+                damages.append((rel, mode, rng.randrange(limit)))
+        # A single cut of `db` inside the bytes step j wrote is a state a power cut during
+        # step j leaves, whichever way the offset was drawn.
+        tr = snaps.torn_region(j, "db")
+        legit = (len(damages) == 1 and damages[0][0] == "db" and tr is not None
+                 and damages[0][2] >= tr[0])
         # The records that must survive: those acknowledged at states whose data of every
         # damaged file lies before its damage point (and all states before them).
         K = -1
@@ -735,7 +766,7 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
                 break
         upto = states[K].maxseq if K >= 0 else None
         copy = base / f"trial-{t}"
-        shutil.copytree(states[j].snap, copy, symlinks=True)
+        copy_tree(states[j].snap, copy)
         for rel, mode, off in damages:
             pl_damage(copy / rel, mode, off)
         desc = ", ".join(f"{rel} {mode} at {off} of {files[rel]}" for rel, mode, off in damages)
@@ -745,9 +776,11 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
         st.count("regions", region)
         v = ledger_verify(env, copy)
         if v.status in ("crash", "timeout", "unclear"):
-            st.finding(f"eds ledger verify {v.status}ed on a damaged copy instead of a clear "
-                       f"error" if v.status != "unclear" else
-                       "eds ledger verify gave no clear verdict on a damaged copy",
+            st.finding({"crash": "eds ledger verify crashed on a damaged copy instead of a "
+                                 "clear error",
+                        "timeout": "eds ledger verify hung on a damaged copy",
+                        "unclear": "eds ledger verify gave no clear verdict on a damaged "
+                                   "copy"}[v.status],
                        **replay, output=v.proc.text() if v.proc else "")
         elif v.status == "valid":
             ok, lost, detail = check_acked(env, copy, acked, upto, v)
@@ -759,21 +792,70 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
                            output=v.proc.text() if v.proc else "")
             else:
                 good, verdict, why = export_verify(env, copy, base / f"bundle-{t}", pub)
-                if not good:
+                exp = verdict.get("export")
+                if not good and exp is not None and exp.rc == 2 and not exp.crashed \
+                        and "error:" in exp.err:
+                    # The export refuses with a clear error what it cannot sign for (e.g. the
+                    # first batch torn: records, no checkpoint yet; the next append writes
+                    # one). Nothing acknowledged is lost: survived, noted.
+                    st.survived += 1
+                    st.bump("opened_but_export_refused")
+                    ex = st.extra.setdefault("export_refused_examples", [])
+                    if len(ex) < 3:
+                        ex.append({**replay, "message": exp.err.strip()[:300]})
+                elif not good:
                     st.finding("eds ledger verify says valid but the exported bundle does not "
                                "verify", **replay, detail=why)
                 else:
                     st.survived += 1
                     dropped = states[j].maxseq - v.head_seq
+                    # Records acknowledged before the cut (at state j-1 for a tear during
+                    # step j, at state j for damage to data already durable) that the copy
+                    # no longer holds although it verifies: the store rolled back to an
+                    # earlier consistent prefix, which nothing on the device can notice.
+                    if legit or region == "torn-append":
+                        durable = states[j - 1].maxseq if j > 0 else -1
+                    else:
+                        durable = states[j].maxseq
+                    if v.head_seq < durable:
+                        st.bump("opened_rolled_back_durable_records", durable - v.head_seq)
+                        st.bump("opened_rolled_back_trials")
+                        ex = st.extra.setdefault("rolled_back_examples", [])
+                        if len(ex) < 3:
+                            ex.append({**replay, "head_after": v.head_seq,
+                                       "durable_head_before": durable})
+                    if legit:
+                        # After a power cut the robot goes on recording.
+                        pa = env.run("eds", ["ledger", "stress", "--db", copy, "--key",
+                                             base / "device.key", "--device-id", device,
+                                             "--max-records", v.head_seq + 4,
+                                             "--blob-bytes", 100])
+                        va = ledger_verify(env, copy)
+                        if pa.rc != 0 or va.status != "valid" or va.head_seq != v.head_seq + 3:
+                            st.finding("after a power-cut tear the ledger opens but cannot "
+                                       "append", **replay, output=pa.text(),
+                                       verify=va.status)
+                        else:
+                            st.bump("legit_tear_appended_after")
                     st.bump("opened_records_dropped_after_damage_point", max(dropped, 0))
                     if dropped > 0:
                         st.bump("opened_with_tail_dropped")
                     if legit:
                         st.bump("legit_tear_opened")
-                    shutil.rmtree(base / f"bundle-{t}", ignore_errors=True)
+                    remove_tree(base / f"bundle-{t}")
+        elif v.code == "empty_chain" and upto is None:
+            # Nothing acknowledged before the damage point, and the store is empty: a first
+            # append torn (or its data destroyed). Nothing to lose; the next append starts it.
+            st.survived += 1
+            st.bump("opened_empty")
         else:
             st.detected += 1
             st.count("detected_codes", v.code or v.status)
+            ex = st.extra.setdefault("detected_examples", {})
+            lst = ex.setdefault(v.code or v.status, [])
+            if len(lst) < 2:
+                lst.append({"trial": t, "damage": desc,
+                            "message": (v.proc.out + v.proc.err).strip()[:300]})
             if legit:
                 # A power cut during a step can leave this state: the ledger then refuses to
                 # open until someone looks (by design: a torn tail is never repaired). Noted,
@@ -784,7 +866,7 @@ def campaign_powerloss(env: Env, st: Stats, rng: random.Random, trials: int, qui
                     notes.append({**replay, "verdict": f"{v.status} {v.code}",
                                   "message": (v.proc.out + v.proc.err).strip()[:400]})
         env.say(f"  trial {t}: state {j}, {desc}: {v.status} {v.code} (protected to {upto})")
-        shutil.rmtree(copy, ignore_errors=True)
+        remove_tree(copy)
         if (t + 1) % 25 == 0:
             log(f"  {t + 1}/{trials} trials: survived {st.survived}, detected {st.detected}, "
                 f"bad {st.bad}")
@@ -862,8 +944,11 @@ def campaign_diskfull(env: Env, st: Stats, rng: random.Random, trials: int, quic
                 st.bump("no_enospc")
             elif SPACE_RE.search(p.err):
                 st.detected += 1
-                st.count("enospc_messages", re.sub(r"[0-9a-f]{64}|\d+", "N",
-                                                   p.err.strip().splitlines()[-1])[:160])
+                where = ("blob file" if "/objects/" in p.err else
+                         "sled store" if "ledger store" in p.err else "other")
+                st.count("enospc_at", where)
+                ex = st.extra.setdefault("enospc_examples", {})
+                ex.setdefault(where, re.sub(r"/\S+/", ".../", p.err.strip())[:240])
             else:
                 st.finding("the error at ENOSPC does not name the problem", **replay,
                            output=p.text())
@@ -880,20 +965,40 @@ def campaign_diskfull(env: Env, st: Stats, rng: random.Random, trials: int, quic
                 st.count("append_when_full_other_errors", p2.err.strip()[:160])
             v_full = ledger_verify(env, db)
             st.count("verify_while_full", v_full.status)
+            if v_full.status != "valid" and v_full.proc is not None:
+                ex = st.extra.setdefault("verify_while_full_examples", [])
+                msg = re.sub(r"/\S+/", ".../", (v_full.proc.out + v_full.proc.err).strip())
+                if msg[:200] not in ex and len(ex) < 3:
+                    ex.append(msg[:200])
             if v_full.status in ("crash", "timeout", "unclear"):
                 st.finding(f"eds ledger verify on a full disk: {v_full.status}", **replay,
                            output=v_full.proc.text() if v_full.proc else "")
+            # Read-only commands while the disk is full (the uplink and an export would need
+            # them to get the evidence off the device): noted.
+            ph = env.run("eds", ["ledger", "head", "--db", db])
+            pe = env.run("eds", ["ledger", "export", "--db", db, "--out", base / f"full-{t}"])
+            remove_tree(base / f"full-{t}")
+            # (nothing listens there: the question is only whether it gets to the network)
+            ps = env.run("eds", ["sync", "--db", db, "--url",
+                                 f"http://127.0.0.1:{env.free_port()}", "--once",
+                                 "--give-up-after-s", 1], timeout=120)
+            for name, pr in (("head", ph), ("export", pe), ("sync", ps)):
+                if pr.crashed or pr.timed_out:
+                    st.finding(f"eds ledger {name} on a full disk crashed", **replay,
+                               output=pr.text())
+                st.count(f"{name}_while_full", "ok" if pr.rc == 0 else
+                         "no space" if SPACE_RE.search(pr.err) else f"exit {pr.rc}")
             last = max(acked) if acked else None
             # Copied elsewhere as it is: opens, verifies, every acknowledged record there.
             copy = base / f"copy-{t}"
-            shutil.copytree(db, copy, symlinks=True)
+            copy_tree(db, copy)
             okc, lostc, whyc = check_acked(env, copy, acked, last) if acked else (True, 0, "")
             if not okc:
                 st.records_lost += lostc
                 st.acked_missing += lostc
                 st.finding("a copy of the ledger after ENOSPC does not verify or lacks an "
                            "acknowledged record", **replay, detail=whyc)
-            shutil.rmtree(copy, ignore_errors=True)
+            remove_tree(copy)
             # Space freed in place: opens, verifies, holds every acknowledged record, appends.
             remount(mnt, 262_144)
             if acked:
@@ -921,7 +1026,7 @@ def campaign_diskfull(env: Env, st: Stats, rng: random.Random, trials: int, quic
                 elif not good:
                     st.finding("the bundle exported after ENOSPC does not verify", **replay,
                                detail=whyb)
-                shutil.rmtree(base / f"bundle-{t}", ignore_errors=True)
+                remove_tree(base / f"bundle-{t}")
             if st.bad == bad_before:
                 st.survived += 1
             env.say(f"  trial {t}: {replay} -> exit {p.rc}: {p.err.strip()[-160:]}")
@@ -952,9 +1057,11 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
     devices = [f"clock-rig-{t}" for t in range(trials)]
     ledgers: list[tuple[str, Path, dict]] = []
 
-    def fake_env(offset_s: float | None = None, file: Path | None = None) -> dict:
+    def fake_env(offset_s: float | None = None, file: Path | None = None) -> dict | None:
         if lib is None:
-            return {}
+            return None
+        # Only the wall clock steps (as NTP or a dead RTC battery does); CLOCK_MONOTONIC
+        # never goes back.
         e = {"LD_PRELOAD": lib, "TZ": "UTC", "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
         if file is not None:
             e.update({"FAKETIME_TIMESTAMP_FILE": str(file), "FAKETIME_NO_CACHE": "1"})
@@ -962,10 +1069,28 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
             e["FAKETIME"] = f"{offset_s:+.3f}"
         return e
 
-    def jump(rng: random.Random) -> float:
-        """A backwards step of the wall clock, in seconds (a millisecond to 20 years)."""
-        return rng.choice([0.001, 0.05, 0.9, 30, 3600, 86_400 * 3, 86_400 * 400,
-                           86_400 * 365 * 20]) * rng.uniform(0.5, 1.5)
+    def step_back(offset: float) -> float:
+        """The offset after a backwards step of the wall clock: a millisecond to 20 years, or
+        back to 1970 (a dead RTC battery); never before the epoch."""
+        floor = -(time.time() - 1.0)
+        if rng.random() < 0.05:
+            return floor + rng.uniform(0, 86_400)
+        d = rng.choice([0.001, 0.05, 0.9, 30, 3600, 86_400 * 3, 86_400 * 400,
+                        86_400 * 365 * 20]) * rng.uniform(0.5, 1.5)
+        return max(offset - d, floor + rng.uniform(0, 86_400))
+
+    if lib is not None:
+        # libfaketime must move the agent's clock, or the jumps test nothing.
+        probe = base / "probe"
+        p = env.run("eds", ["ledger", "append", "--db", probe, "--key", key, "--device-id",
+                            "clock-probe", "--kind", "note"], env=fake_env(-86_400.0))
+        rec, _ = show(env, probe, 0) if p.rc == 0 else (None, None)
+        day_ago = (time.time() - 86_400) * 1000
+        effective = bool(rec) and abs(rec["timestamp_ms"] - day_ago) < 120_000
+        st.extra["faketime_effective"] = effective
+        if not effective:
+            log("  warning: libfaketime does not move eds's clock; clock steps not tested")
+            lib = None
 
     for t in range(trials):
         device = devices[t]
@@ -977,18 +1102,23 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
         in_process = lib is not None and t % 2 == 1
         replay = {"trial": t, "device": device, "in_process": in_process}
         bad_before = st.bad
-        jumps = 0
+        steps_back = 0
         for i in range(appends):
             explicit = None
+            stepped = False
             if i > 0 and rng.random() < 0.25:
                 if rng.random() < 0.6:
                     explicit = prev_ts - rng.choice([1, 1000, 86_400_000 * 30])
                 else:
                     explicit = prev_ts + rng.randint(0, 5000)
             elif i > 0 and lib is not None:
-                if rng.random() < 0.75:
-                    offset -= jump(rng)
-                    jumps += 1
+                if rng.random() < 0.85:
+                    offset = step_back(offset)
+                    stepped = True
+                elif rng.random() < 0.15:
+                    # A step years forward (a bad GPS or NTP answer): every later record
+                    # keeps that future timestamp until the clock gets there. Counted below.
+                    offset += 86_400 * 365 * rng.uniform(1, 20)
                 else:
                     offset += rng.uniform(0, 5)
             args = ["ledger", "append", "--db", db, "--key", key, "--device-id", device,
@@ -1008,6 +1138,9 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
                                "refused clearly", **replay, append=i, given=explicit,
                                previous=prev_ts, output=p.text())
                 continue
+            if stepped:
+                st.tried += 1
+                steps_back += 1
             if p.rc != 0 or not acks:
                 st.finding("an append failed after a clock step", **replay, append=i,
                            offset_s=offset, output=p.text())
@@ -1019,39 +1152,63 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
             else:
                 lo = int((t0 + offset) * 1000) - 50
                 hi = int((t1 + offset) * 1000) + 50
+                if prev_ts > hi:
+                    st.bump("timestamps_raised_to_previous")
                 expect[seq] = (max(lo, prev_ts), max(hi, prev_ts), f"clock {offset:+.3f} s")
-                if i > 0:
-                    st.tried += 1
-            # The record's timestamp, to know the head's (what the next step compares to).
             rec, _ = show(env, db, seq)
             prev_ts = rec["timestamp_ms"] if rec else prev_ts
         if in_process:
-            # A running `eds ledger stress` whose wall clock steps back every few milliseconds.
+            # A running `eds ledger stress` whose wall clock steps every few milliseconds,
+            # mostly backwards: between appends, inside group commits.
             ft = base / f"faketime-{t}"
             ft.write_text(f"{offset:+.3f}\n")
-            n0 = (max(acked) + 1) if acked else 0
             child = env.spawn("eds", ["ledger", "stress", "--db", db, "--key", key,
                                       "--device-id", device, "--batch",
-                                      rng.choice([1, 1, 4, 20]), "--max-records", n0 + 300],
-                              env=fake_env(file=ft))
+                                      rng.choice([1, 1, 4, 20])], env=fake_env(file=ft))
+            lines: list[str] = []
+            stop = threading.Event()
+
+            def read_acks(child=child, lines=lines, stop=stop) -> None:
+                assert child.stdout is not None
+                for raw in child.stdout:
+                    lines.append(raw.decode(errors="replace"))
+                    if stop.is_set():
+                        break
+                # Closing its standard output makes `eds ledger stress` stop appending.
+                child.stdout.close()
+
+            reader = threading.Thread(target=read_acks, daemon=True)
+            reader.start()
             steps = 0
-            while child.poll() is None and steps < 400:
-                time.sleep(rng.uniform(0.002, 0.03))
-                offset -= jump(rng) if rng.random() < 0.8 else -rng.uniform(0, 2)
+            target = 60 if quick else 200
+            while child.poll() is None and steps < target and len(lines) < 8000:
+                time.sleep(rng.uniform(0.001, 0.012))
+                if rng.random() < 0.8:
+                    offset = step_back(offset) if rng.random() < 0.3 else offset - rng.uniform(
+                        0.001, 5)
+                    steps += 1
+                else:
+                    offset += rng.uniform(0, 2)
                 tmp = ft.with_suffix(".tmp")
                 tmp.write_text(f"{offset:+.3f}\n")
                 os.replace(tmp, ft)
-                steps += 1
-            out, err = child.communicate(timeout=300)
-            p = Proc(child.args, child.returncode, out.decode(), err.decode(), 0)
-            jumps += steps
+            stop.set()
+            reader.join(60)
+            try:
+                child.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                env.kill(child)
+            err = child.stderr.read() if child.stderr else b""
+            env.children.remove(child)
+            p = Proc(child.args, child.returncode, "".join(lines), err.decode(), 0)
+            steps_back += steps
             st.tried += steps
-            for s, h in parse_acks(p.out):
-                acked[s] = h
+            st.bump("in_process_clock_steps_back", steps)
+            for s_, h in parse_acks(p.out):
+                acked[s_] = h
             if p.rc != 0:
                 st.finding("eds ledger stress failed while its clock stepped back", **replay,
                            output=p.text())
-            st.bump("in_process_clock_steps", steps)
         # The chain: valid, every acknowledged record there, no timestamp below the previous.
         last = max(acked) if acked else None
         ok, lost, why = check_acked(env, db, acked, last)
@@ -1071,7 +1228,6 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
                 if b["timestamp_ms"] < a["timestamp_ms"]:
                     st.finding("a timestamp went back", **replay, sequence=b["sequence"],
                                timestamp_ms=b["timestamp_ms"], previous=a["timestamp_ms"])
-            raised = 0
             for r in recs:
                 e = expect.get(r["sequence"])
                 if e is None:
@@ -1081,19 +1237,18 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
                     st.finding("a record's timestamp is neither the clock's nor the previous "
                                "record's", **replay, sequence=r["sequence"],
                                timestamp_ms=r["timestamp_ms"], expected=[lo, hi], how=how)
-                if how.startswith("clock") and r["timestamp_ms"] == lo and lo > 0:
-                    raised += 1
             st.bump("records", len(recs))
-            if lib is not None and t == 0 and recs:
-                # libfaketime must actually move the agent's clock, or this campaign tests
-                # nothing: the first clock step back was a real one.
-                st.extra["faketime_effective"] = any(
-                    r["timestamp_ms"] < int(time.time() * 1000) - 60_000 for r in recs) or \
-                    all(e[2] == "explicit" for e in expect.values())
+            future = int(time.time() * 1000) + 86_400_000
+            st.bump("records_with_a_future_timestamp", sum(
+                1 for r in recs if r["timestamp_ms"] > future))
+            equal = sum(1 for a, b in zip(recs, recs[1:])
+                        if b["timestamp_ms"] == a["timestamp_ms"])
+            st.bump("records_with_the_previous_timestamp", equal)
+        remove_tree(bundle)
         ledgers.append((device, db, acked))
         if st.bad == bad_before:
-            st.survived += jumps
-        env.say(f"  trial {t}: {len(acked)} records, {jumps} clock steps back, "
+            st.survived += steps_back
+        env.say(f"  trial {t}: {len(acked)} records, {steps_back} clock steps back, "
                 f"offset now {offset:+.1f} s")
     # The cloud's verification gate reads the same chains: each ledger pushes cleanly.
     try:
@@ -1108,7 +1263,9 @@ def campaign_clock(env: Env, st: Stats, rng: random.Random, trials: int, quick: 
         for device, db, acked in ledgers:
             p = env.run("eds", ["push", "--db", db, "--url", cloud.url, "--json"], timeout=300)
             head = cloud.head(device)
-            if p.rc != 0 or not head or head.get("sequence") != max(acked, default=-1):
+            lseq, lhash, _ = ledger_head(env, db)
+            if p.rc != 0 or not head or head.get("sequence") != lseq or \
+                    head.get("record_hash") != lhash:
                 st.finding("the cloud refused a ledger whose clock stepped back", device=device,
                            output=p.text(), cloud_head=head)
             else:
@@ -1131,7 +1288,8 @@ def campaign_kill_sync(env: Env, st: Stats, rng: random.Random, kills: int, quic
     db = base / "ledger"
     p = env.run("eds", ["mission", "synthetic", "--db", db, "--key", key, "--device-id", device,
                         "--hours", 0.25 if quick else 1, "--reports", 1 if quick else 3,
-                        "--scan-bytes", 3_000_000, "--heatmap-bytes", 200_000,
+                        "--scan-bytes", 1_000_000 if quick else 3_000_000,
+                        "--heatmap-bytes", 200_000,
                         "--flag-every-s", 300, "--seed", rng.randrange(1 << 30)], timeout=600)
     if p.rc != 0:
         raise HarnessError("eds mission synthetic:\n" + p.text())
@@ -1142,32 +1300,52 @@ def campaign_kill_sync(env: Env, st: Stats, rng: random.Random, kills: int, quic
     cloud = Cloud(env, base / "cloud", [(device, pub)])
     cloud.start()
     big = base / "scan.ply"
+
+    def extend(n: int) -> None:
+        """More backlog beside the ledger's records: a stress run (records, small or large
+        blobs) and now and then a report with a multi-MB blob."""
+        count, blob = rng.choice([(rng.randint(50, 400), 0), (rng.randint(1000, 4000), 0),
+                                  (rng.randint(20, 100), 2000), (rng.randint(2, 10), 100_000),
+                                  (rng.randint(1, 4), 600_000)])
+        pa = env.run("eds", ["ledger", "stress", "--db", db, "--key", key, "--device-id",
+                             device, "--max-records", n + count, "--batch",
+                             rng.choice([1, 50]), "--blob-bytes", blob])
+        if pa.rc != 0:
+            raise HarnessError("extending the backlog:\n" + pa.text())
+        if rng.random() < 0.6:
+            big.write_bytes(rng.randbytes(rng.choice([500_000, 1_500_000] if quick else
+                                                     [1_000_000, 3_000_000, 6_000_000])))
+            pa = env.run("eds", ["ledger", "append", "--db", db, "--key", key, "--device-id",
+                                 device, "--kind", "report", "--blob", big])
+            if pa.rc != 0:
+                raise HarnessError("extending the backlog:\n" + pa.text())
+
     try:
         done = 0
         runs = 0
         complete_runs = 0
         cloud_max = -1  # the highest sequence the cloud ever said it held
         ledger_max = -1
-        cap = 2.5
+        cap = 1.5
         while done < kills:
             runs += 1
+            before = cloud_max
             child = env.spawn("eds", ["sync", "--db", db, "--url", cloud.url, "--key", key,
                                       "--link", "ethernet", "--profiles", profiles, "--once",
                                       "--json", "--give-up-after-s", 60])
+            t0 = time.monotonic()
             delay = rng.uniform(0, cap)
-            deadline = time.monotonic() + delay
-            while time.monotonic() < deadline and child.poll() is None:
+            while time.monotonic() < t0 + delay and child.poll() is None:
                 time.sleep(0.005)
-            if child.poll() is None:
+            killed = child.poll() is None
+            if killed:
                 env.kill(child)
                 done += 1
                 st.tried += 1
-                killed = True
-            else:
-                killed = False
             out, err = child.communicate()
+            took = time.monotonic() - t0
             proc = Proc(child.args, child.returncode, out.decode(errors="replace"),
-                        err.decode(errors="replace"), delay)
+                        err.decode(errors="replace"), took)
             env.children.remove(child)
             state_ok = True
             if not killed:
@@ -1196,34 +1374,27 @@ def campaign_kill_sync(env: Env, st: Stats, rng: random.Random, kills: int, quic
                            run=runs, output=lp.text())
                 state_ok = False
             ledger_max = max(ledger_max, lseq)
-            if killed and state_ok:
-                st.survived += 1
-            if killed and done % 10 == 0:
-                v = ledger_verify(env, db)
-                if v.status != "valid":
-                    st.finding("the ledger does not verify after killed syncs", run=runs,
-                               output=v.proc.text() if v.proc else "")
-                log(f"  {done}/{kills} kills ({runs} runs, {complete_runs} finished by "
-                    f"themselves), cloud at {hseq + 1} of {lseq + 1} records")
-            if not killed or rng.random() < 0.15:
-                # Caught up (or now and then anyway): more backlog, records and blobs.
-                n = lseq + 1
-                what = rng.choice(["stress", "stress", "blob"])
-                if what == "stress":
-                    pa = env.run("eds", ["ledger", "stress", "--db", db, "--key", key,
-                                         "--device-id", device, "--max-records",
-                                         n + rng.randint(5, 400), "--batch",
-                                         rng.choice([1, 50]), "--blob-bytes",
-                                         rng.choice([0, 2000, 100_000, 600_000])])
-                else:
-                    big.write_bytes(rng.randbytes(rng.choice([1_000_000, 3_000_000])))
-                    pa = env.run("eds", ["ledger", "append", "--db", db, "--key", key,
-                                         "--device-id", device, "--kind", "report", "--blob",
-                                         big])
-                if pa.rc != 0:
-                    raise HarnessError("extending the backlog:\n" + pa.text())
-                if not killed:
-                    cap = min(cap * 1.2, 8.0)
+            if killed:
+                # Where the kill landed, as far as the cloud's head tells.
+                st.count("kills_at", "records" if before < hseq < lseq else
+                         "before any new record was stored" if hseq == before < lseq else
+                         "after every record was stored (blobs, checkpoint, receipt)")
+                if state_ok:
+                    st.survived += 1
+                if done % 10 == 0:
+                    v = ledger_verify(env, db)
+                    if v.status != "valid":
+                        st.finding("the ledger does not verify after killed syncs", run=runs,
+                                   output=v.proc.text() if v.proc else "")
+                    log(f"  {done}/{kills} kills ({runs} runs, {complete_runs} finished by "
+                        f"themselves), cloud at {hseq + 1} of {lseq + 1} records")
+            else:
+                # Caught up: the next run must be killed while sending, so more backlog, and
+                # the kill window follows how long a run takes.
+                cap = min(max(0.3, 0.8 * took), 6.0) if cap > took else cap
+                extend(lseq + 1)
+            if killed and rng.random() < 0.25:
+                extend(lseq + 1)  # appending beside an interrupted upload
         # The last run, uninterrupted.
         final = env.run("eds", ["sync", "--db", db, "--url", cloud.url, "--key", key,
                                 "--link", "ethernet", "--profiles", profiles, "--once",
@@ -1293,11 +1464,16 @@ def campaign_kill_sync(env: Env, st: Stats, rng: random.Random, kills: int, quic
         st.extra["blobs"] = len(blobs)
         if total:
             st.extra["blob_bytes_received_ratio"] = round(
-                st.extra["cloud_blob_chunk_bytes_total"] / total, 3)
-        if int(m.get("eds_blobs_stored_total", -1)) != len(blobs):
-            st.finding("the cloud stored a different number of blobs than the ledger names",
-                       blobs_stored_total=int(m.get("eds_blobs_stored_total", -1)),
-                       ledger_blobs=len(blobs))
+                st.extra["cloud_blob_chunk_bytes_total"] / total, 6)
+            st.extra["blob_bytes_received_beyond_blob_bytes"] = \
+                st.extra["cloud_blob_chunk_bytes_total"] - total
+        extra_blobs = sorted(stored_blobs - set(blobs))
+        if extra_blobs:
+            st.finding("the cloud stores blobs no ledger record names", blobs=extra_blobs[:10])
+        # eds_blobs_stored_total also counts a whole-blob upload of a blob already stored (the
+        # killed sync's request landed, the restarted one sent it again): informational.
+        st.extra["cloud_blobs_stored_total_minus_distinct"] = int(
+            m.get("eds_blobs_stored_total", 0)) - len(blobs)
         cb = cloud.bundle(device, base / "cloud-bundle")
         v = env.run("eds-verify", [cb, "--pubkey", pub, "--json"])
         try:
@@ -1365,10 +1541,10 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
     if not ifc.is_file():
         raise HarnessError(f"{ifc}: missing (EDS_SHARED_DATA)")
     defects = REPO / "infra" / "scenarios" / "fzk-mission-defects.toml"
-    sweeps_per_mission = 8 if quick else 12
+    sweeps_per_mission = 8 if quick else 20
     cache = base / "sweeps-cache"
     args = ["mission", "simulate", "--ifc", ifc, "--storey", "Erdgeschoss", "--out", cache,
-            "--sweeps", sweeps_per_mission, "--step-deg", 3, "--seed", rng.randrange(1000),
+            "--sweeps", sweeps_per_mission, "--step-deg", 2, "--seed", rng.randrange(1000),
             "--malformed", "truncated@3"]
     if defects.is_file():
         args += ["--defects", defects]
@@ -1384,8 +1560,10 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
     db = base / "ledger"
     done = 0
     mission_no = 0
-    startup = 4.0  # refined from the first runs: seconds until the first sweep event
-    per_sweep = 1.0
+    startup = 3.0  # refined from the runs: seconds until the first sweep event (the start-up
+    # phase is drawn in [0, startup]: the ledger open, the resume, the model preparation)
+    per_sweep = 1.0  # seconds per sweep
+    report_s = 6.0  # seconds from the last sweep to the `ended` event (the report)
     post_kill_heads: list[tuple[int, str]] = []
     device = "kill-mission-rig-1"
     while done < kills:
@@ -1405,7 +1583,7 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
         replay = {"mission": mid}
         while not complete:
             # The driver: a few more sweeps renamed into place, END after the last.
-            more = rng.randint(0, 5) if fed < len(names) else 0
+            more = rng.randint(0, 6) if fed < len(names) else 0
             if runs == 0:
                 more = max(more, 1)
             if done >= kills:
@@ -1425,17 +1603,36 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
                               stderr=errf)
             errf.close()
             reader = EventReader(child)
-            # A third of the kills during start-up (ledger open, resume, model preparation),
-            # the rest while sweeps are inspected and recorded, or at the end.
-            if rng.random() < 0.33:
-                delay = rng.uniform(0, startup)
-            else:
-                delay = startup + rng.uniform(0, per_sweep * 3)
+            # Where this run is killed: during start-up (ledger open, resume, model
+            # preparation), a little after its m-th sweep record (inside the inspection or the
+            # group commit of the next one), or after its last pending sweep (the report).
+            pending = max(0, fed - len(acked))
+            phases = ["start-up"] + (["sweeps"] if pending else []) + (
+                ["report"] if fed == len(names) else ["idle"])
+            weight = {"start-up": 3, "sweeps": 5, "report": 3, "idle": 1}
+            phase = rng.choices(phases, [weight[x] for x in phases])[0]
+            # (m = 0: the `started` event; the model is prepared before it.)
+            m = rng.randint(0, pending - 1) if phase == "sweeps" else pending
+            after = rng.uniform(0, per_sweep) if phase == "sweeps" else rng.uniform(
+                0, report_s * 1.2) if phase == "report" else rng.uniform(0, 1.0)
+            at = t0 + rng.uniform(0, startup) if phase == "start-up" else None
             if done >= kills:
-                delay = 900.0  # the last run of the last mission: uninterrupted
-            deadline = t0 + delay
-            while time.monotonic() < deadline and child.poll() is None:
-                time.sleep(0.01)
+                at, phase = t0 + 900.0, "none"  # the last run of the last mission: uninterrupted
+            give_up = t0 + 120.0
+            while child.poll() is None:
+                now = time.monotonic()
+                if at is None:
+                    sw = [e for e in reader.snapshot() if e.get("event") == "sweep"]
+                    st_ev = [e for e in reader.snapshot() if e.get("event") == "started"]
+                    if m == 0 and st_ev:
+                        at = st_ev[0]["_arrived"] + after
+                    elif m > 0 and len(sw) >= m:
+                        at = sw[m - 1]["_arrived"] + after
+                    elif now > give_up:
+                        at = now
+                if at is not None and now >= at:
+                    break
+                time.sleep(0.005)
             killed = child.poll() is None
             if killed:
                 env.kill(child)
@@ -1462,6 +1659,13 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
             if killed:
                 done += 1
                 st.tried += 1
+                started = any(e.get("event") == "started" for e in events)
+                all_in = len(acked) >= fed
+                end = (mdir / "sweeps" / "END").exists()
+                st.count("kills_at", "start-up (before the started event)" if not started
+                         else "route done, report being written" if all_in and end
+                         else "waiting for the driver's next sweep" if all_in
+                         else "inspecting and recording sweeps")
                 seq, h, hp = ledger_head(env, db)
                 if seq == -2:
                     st.finding("the ledger does not open after a killed mission", **replay,
@@ -1483,6 +1687,9 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
                            stderr=(mdir / "run.err").read_text(errors="replace")[-1500:])
                 break
             complete = True
+            marks = [e["_arrived"] for e in events if e.get("event") in ("started", "sweep")]
+            if marks:
+                report_s = max(0.5, 0.5 * report_s + 0.5 * (ended["_arrived"] - marks[-1]))
         st.bump("missions")
         st.bump("mission_runs", runs)
         # The mission as the ledger holds it.
@@ -1533,7 +1740,7 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
                                       if r["payload"].get("status") == "refused"))
         st.bump("mission_starts", sum(1 for r in mine if r["kind"] == "mission_start"))
         st.bump("flags", len(anomalies))
-        shutil.rmtree(bundle, ignore_errors=True)
+        remove_tree(bundle)
     # Every head seen right after a kill is still in the final chain, with its hash.
     lost_heads = 0
     for seq, h in sorted(set(post_kill_heads))[-60:]:
@@ -1545,16 +1752,17 @@ def campaign_kill_mission(env: Env, st: Stats, rng: random.Random, kills: int, q
     st.records_lost += lost_heads
     st.extra["startup_s_estimate"] = round(startup, 2)
     st.extra["per_sweep_s_estimate"] = round(per_sweep, 2)
+    st.extra["report_s_estimate"] = round(report_s, 2)
 
 
 # ---------------------------------------------------------------------------- main
 
 DEFAULTS = {  # (full, quick): trials, or kills for kill-*
-    "powerloss": (240, 24),
-    "diskfull": (25, 3),
+    "powerloss": (240, 40),
+    "diskfull": (25, 4),
     "clock": (12, 2),
-    "kill-sync": (60, 6),
-    "kill-mission": (60, 5),
+    "kill-sync": (60, 8),
+    "kill-mission": (60, 6),
 }
 RUNNERS = {
     "powerloss": campaign_powerloss,
@@ -1624,7 +1832,7 @@ def main(argv: list[str] | None = None) -> int:
             if st.failed:
                 status = max(status, 1) if status != 2 else 2
             if not a.keep:
-                shutil.rmtree(work / name, ignore_errors=True)
+                remove_tree(work / name)
     except KeyboardInterrupt:
         log("interrupted")
         status = 2
@@ -1633,7 +1841,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in work.glob("diskfull/mnt-*"):
             umount(m)
         if not a.keep:
-            shutil.rmtree(work, ignore_errors=True)
+            remove_tree(work)
     log(f"edge faults: {len(results)} campaigns in {time.monotonic() - t_all:.1f} s, "
         f"{sum(s.bad for s in results)} bad, seed {seed}")
     if status == 1:
