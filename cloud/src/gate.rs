@@ -156,7 +156,11 @@ impl GateError {
             GateError::Malformed { .. } => 400,
             GateError::Rejected(_) => 422,
             GateError::Equivocation { .. } => 409,
-            GateError::Checkpoint { code, .. } if *code == "records_missing" => 409,
+            GateError::Checkpoint { code, .. }
+                if *code == "records_missing" || *code == "equivocation" =>
+            {
+                409
+            }
             GateError::Checkpoint { .. } => 422,
             GateError::Blob { code, .. }
                 if *code == "blob_too_large" || *code == "body_too_large" =>

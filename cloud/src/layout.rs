@@ -38,6 +38,15 @@ pub fn equivocation(device: &str, seq: u64, hash: &[u8; 32]) -> String {
     format!("equivocations/{device}/{seq:020}/{}", hex::encode(hash))
 }
 
+/// A device-signed checkpoint whose root contradicts the stored chain (evidence), by its tree
+/// size and the BLAKE3 of the signed note.
+pub fn checkpoint_equivocation(device: &str, size: u64, note_hash: &[u8; 32]) -> String {
+    format!(
+        "equivocations/{device}/checkpoints/{size:020}-{}",
+        hex::encode(note_hash)
+    )
+}
+
 /// Key of a blob's content.
 pub fn blob(hash: &[u8; 32]) -> String {
     format!("blobs/{}", hex::encode(hash))

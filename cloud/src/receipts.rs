@@ -127,10 +127,28 @@ impl Gate {
             .collect();
         let root = merkle::root(&leaves);
         if &root != cp.root_hash() {
+            // Signed by a key of the stored chain over another history of the same records:
+            // the device (or a copy of its ledger rolled back and re-signed) equivocates. The
+            // signed note is the proof; keep it.
+            let note_hash = *blake3::hash(signed.as_bytes()).as_bytes();
+            let key = layout::checkpoint_equivocation(device, cp.size(), &note_hash);
+            self.store
+                .put_if_absent(&key, Bytes::from(signed.to_owned()), ObjectClass::Evidence)
+                .await?;
+            self.metrics.inc("eds_equivocations_total");
+            tracing::error!(
+                alert = "equivocation",
+                device,
+                size = cp.size(),
+                evidence = %key,
+                "ALERT: device signed a checkpoint of another history than its stored chain"
+            );
             return Err(cp_err(
-                "checkpoint_mismatch",
+                "equivocation",
                 format!(
-                    "checkpoint root for size {} differs from the stored chain's",
+                    "checkpoint root for size {} differs from the stored chain's: a \
+                     checkpoint signed by this device's key over another history (a rolled-back \
+                     or cloned ledger); kept as evidence",
                     cp.size()
                 ),
             ));

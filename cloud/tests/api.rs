@@ -478,10 +478,8 @@ async fn rejections_have_stable_codes_and_write_nothing() {
         alt.checkpoint(3).into_bytes(),
     )
     .await;
-    assert_eq!(
-        (s, err_code(&v)),
-        (StatusCode::UNPROCESSABLE_ENTITY, "checkpoint_mismatch")
-    );
+    // A checkpoint the device signed over another history: equivocation, kept as evidence.
+    assert_eq!((s, err_code(&v)), (StatusCode::CONFLICT, "equivocation"));
     let (s, v) = json(
         &app,
         "POST",

@@ -3,7 +3,9 @@
 //! refuses them as `equivocation` (exit 1 of `eds push`), keeps each as evidence under
 //! `equivocations/{device}/{seq}/{hash}`, counts it, and the stored chain is untouched: its
 //! head, its records and its bundle (which `eds-verify` accepts) are those of the original
-//! history, and the device's next genuine records are still taken.
+//! history, and the device's next genuine records are still taken. A fork shorter than the
+//! stored chain is caught by its signed checkpoint, kept under
+//! `equivocations/{device}/checkpoints/`.
 
 use eds_tests::ingest::*;
 
@@ -78,6 +80,29 @@ fn a_ledger_restored_from_an_old_snapshot_and_re_signed_is_caught_as_equivocatio
     let bundle = fetch_bundle(url, device, &dir.join("bundle"));
     let (code, report) = eds_verify(&bundle, &pubkey_hex(&key));
     assert_eq!(code, 0, "{report}");
+
+    // A shorter fork (the snapshot plus one re-signed record, behind the cloud's head): no
+    // record to send, but its signed checkpoint contradicts the stored chain — the same
+    // verdict, the signed note kept as evidence.
+    let short_db = dir.join("restored-short");
+    copy_dir(&snapshot, &short_db);
+    build_ledger(&short_db, &key, device, 1, "rewritten-short", |_| None);
+    let short = push(&short_db, url, &[]);
+    assert_eq!(short.code, 1, "{}", short.json);
+    assert_eq!(
+        short.json["error"]["code"], "equivocation",
+        "{}",
+        short.json
+    );
+    let kept: Vec<_> =
+        std::fs::read_dir(store.join("equivocations").join(device).join("checkpoints"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+    assert!(
+        kept.iter().any(|k| k.starts_with(&format!("{:020}-", 4))),
+        "{kept:?}"
+    );
 
     // A second try is refused the same way; the genuine device goes on.
     assert_eq!(

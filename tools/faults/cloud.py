@@ -2634,6 +2634,16 @@ def campaign_rollback(env: Env, o) -> dict:
         for k in eq_keys:
             data, meta = read_store_object(store, moto if store["kind"] == "s3" else None, k)
             parts = k.split("/")
+            if parts[2] == "checkpoints":
+                # A fork shorter than the stored chain: its signed checkpoint is the evidence
+                # (equivocations/{device}/checkpoints/{size:020}-{blake3 of the note}).
+                size_s, _, h = parts[3].partition("-")
+                size = int(size_s)
+                evidence.append({"key": k, "checkpoint_size": size,
+                                 "is_fork_record": data is not None and blake3_hex(data) == h
+                                 and size <= len(fork),
+                                 "original_kept": served == original, **meta})
+                continue
             seq, h = int(parts[2]), parts[3]
             evidence.append({"key": k, "sequence": seq,
                              "is_fork_record": data is not None and seq < len(fork) and data == fork[seq]
@@ -2649,7 +2659,9 @@ def campaign_rollback(env: Env, o) -> dict:
         published = any(fork_flag in k for k in store_keys(store, moto if store["kind"] == "s3" else None, "outbox/")
                         + store_keys(store, moto if store["kind"] == "s3" else None, "delivered/"))
         alerts = sum(1 for line in cloud.log_text().splitlines()
-                     if "ALERT: device signed two different records" in line and dev.id in line)
+                     if ("ALERT: device signed two different records" in line
+                         or "ALERT: device signed a checkpoint of another history" in line)
+                     and dev.id in line)
         survived = bool(refused and intact and detected and kept and not published)
         case = {"trial": t, "variant": variant, "store": store["kind"], "N": n, "M": m, "fork_len": fork_len,
                 "answer": answer, "chain_intact": intact, "equivocation_detected": bool(detected),

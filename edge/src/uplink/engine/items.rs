@@ -107,10 +107,25 @@ impl Run<'_> {
         self.cloud_next = match &head {
             None => 0,
             Some(h) if h.records > snap.len => {
+                // Behind the cloud: a copy of an older ledger, or one rolled back and re-signed.
+                // Its signed checkpoint tells the cloud which (an equivocation is refused and
+                // kept there as evidence).
+                let signed = self.engine.access.with(|l| Ok(l.checkpoint()?))?;
+                if let Some(signed) = signed {
+                    if let Err(e) = self.engine.client.post_checkpoint(&snap.device, &signed) {
+                        if e.code() == Some("equivocation") {
+                            return Err(SyncError::Refused {
+                                what: "the ledger's checkpoint (the ledger is behind the cloud)"
+                                    .into(),
+                                source: e,
+                            });
+                        }
+                    }
+                }
                 return Err(SyncError::Local(format!(
                     "the cloud holds {} records of {}, the ledger only {}: another ledger signs as this device",
                     h.records, snap.device, snap.len
-                )))
+                )));
             }
             Some(h) => {
                 let ours = snap
