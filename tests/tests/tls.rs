@@ -358,16 +358,16 @@ fn the_certificate_reloads_on_sighup_without_dropping_connections() {
 
     // A broken file is refused and the certificate in use stays.
     std::fs::write(&cert, "not a certificate").unwrap();
-    let pid = cloud.pid();
-    assert!(Command::new("kill")
-        .args(["-HUP", &pid.to_string()])
-        .status()
-        .unwrap()
-        .success());
-    wait_for(
-        || cloud.log().contains("TLS reload failed"),
-        "the failed reload",
-    );
+    let hangup_until = |line: &str| {
+        let pid = cloud.pid().to_string();
+        assert!(Command::new("kill")
+            .args(["-HUP", &pid])
+            .status()
+            .unwrap()
+            .success());
+        wait_for(|| cloud.log().contains(line), line);
+    };
+    hangup_until("TLS reload failed");
     let mut c = connect(&addr, &ca.ca_file);
     assert!(get_on(&mut c).contains("200"));
     assert_eq!(server_cert_sha(&c), first);
@@ -376,15 +376,7 @@ fn the_certificate_reloads_on_sighup_without_dropping_connections() {
     let (c2, k2, _) = ca.issue(dir, "ingest-2027", true, false);
     std::fs::copy(&k2, &key).unwrap();
     std::fs::copy(&c2, &cert).unwrap();
-    assert!(Command::new("kill")
-        .args(["-HUP", &pid.to_string()])
-        .status()
-        .unwrap()
-        .success());
-    wait_for(
-        || cloud.log().contains("TLS configuration reloaded"),
-        "the reload",
-    );
+    hangup_until("TLS configuration reloaded");
     let mut new = connect(&addr, &ca.ca_file);
     assert!(get_on(&mut new).contains("200"));
     assert_ne!(
